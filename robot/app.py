@@ -1,0 +1,196 @@
+"""The firmware: drivers, perception, safety and control wired into the control loop's tasks.
+
+Tasks (rates from ``[loop]``):
+
+``camera``   takes the newest frame the driver delivered and publishes it
+``sonar``    pings, publishes the reading, and applies the range rules at once (fast stop)
+``path``     finds the tape in the newest frame (compute pool)
+``control``  safety verdict, arbiter, wheel duties to the motors (critical)
+``watchdog`` checks the loop's own health (critical); the systemd watchdog is fed from here
+
+Every exit path stops the motors (:meth:`Firmware.stop_motors` is an exit callback of the
+loop, and the motors' own ``close`` stops them again).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+from drivers.base import Camera, Motors, RangeSensor
+from drivers.errors import MotorLinkLost
+from drivers.types import Range, RangeState, WheelCommand
+from robot.config import Config
+from robot.control import Arbiter, PathTracker, wheel_duties
+from robot.geometry import GroundPlane, PinholeCamera
+from robot.loop import ControlLoop, PeriodicTask, Runtime, Tick
+from robot.perception.path import ColourPathFollower
+from robot.record import NullRecorder, Recorder
+from robot.safety import Safety, TaskHealth
+from robot.state import Board, Command, SafetyVerdict
+
+log = logging.getLogger(__name__)
+
+#: tasks whose output the selector depends on: their death or stall stops the robot
+FEEDS_SELECTOR = ("camera", "sonar", "path")
+
+
+def ground_plane(cfg: Config) -> GroundPlane:
+    r = cfg.robot
+    camera = PinholeCamera.from_fov(r.camera_width_px, r.camera_height_px, r.camera_hfov_deg, r.camera_vfov_deg)
+    return GroundPlane(camera, r.camera_height_m, r.camera_pitch_deg, r.camera_x_m)
+
+
+class Firmware:
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        camera: Camera,
+        sonar: RangeSensor,
+        motors: Motors,
+        runtime: Runtime,
+        recorder: Recorder | None = None,
+        watchdog_hook: Callable[[], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.camera = camera
+        self.sonar = sonar
+        self.motors = motors
+        self.runtime = runtime
+        self.recorder = recorder or NullRecorder()
+        self.watchdog_hook = watchdog_hook
+        self.board = Board()
+        self.safety = Safety(cfg.safety, cfg.loop, cfg.control)
+        self.tracker = PathTracker(cfg.control)
+        self.arbiter = Arbiter(cfg.control)
+        self.follower = ColourPathFollower(
+            cfg.path, ground_plane(cfg), lookahead_m=cfg.control.lookahead_m, black_luma=cfg.safety.black_frame_luma
+        )
+        self.motor_link_ok = True
+        self.motors_enabled = True
+        self.stop_events: list[tuple[float, str]] = []
+        self._stopped_reason: str | None = None
+        self._last_frame_seq = -1
+        self._last_path_seq = -1
+        self._last_control_t: float | None = None
+        lp = cfg.loop
+        sonar_period = max(1.0 / lp.sonar_hz, sonar.min_period_s)
+        self.tasks = [
+            PeriodicTask("camera", 1.0 / lp.camera_hz, self._camera_step, phase_s=0.002),
+            PeriodicTask("sonar", sonar_period, self._sonar_step, phase_s=0.0),
+            PeriodicTask("path", 1.0 / lp.path_hz, self._path_step, phase_s=0.004),
+            PeriodicTask("control", 1.0 / lp.control_hz, self._control_step, phase_s=0.008, critical=True),
+            PeriodicTask("watchdog", 1.0 / lp.watchdog_hz, self._watchdog_step, phase_s=0.011, critical=True),
+        ]
+        self.loop = ControlLoop(runtime, self.tasks, on_start=[self.camera.start], on_exit=[self.stop_motors])
+
+    # -- tasks --------------------------------------------------------------------------------
+    async def _camera_step(self, tick: Tick) -> None:
+        frame = self.camera.latest()
+        now = self.runtime.now()
+        if frame is None or frame.seq == self._last_frame_seq:
+            if self.board.frame is not None:
+                tick.input_age("frame", now - self.board.frame.t)
+            return
+        self._last_frame_seq = frame.seq
+        self.board.frame = frame
+        tick.input_age("frame", now - frame.t)
+
+    async def _sonar_step(self, tick: Tick) -> None:
+        reading: Range = await self.runtime.io(self.sonar.measure())
+        now = self.runtime.now()
+        board = self.board
+        board.range = reading
+        if reading.state is RangeState.VALID:
+            board.last_valid_range = reading
+            board.last_valid_odometry_m = board.odometry_m
+        tick.input_age("range", now - reading.t)
+        self.recorder.write("range", reading.t, reading)
+        # the fast path: an obstacle stops the motors now, not at the next control tick
+        reasons = self.safety.range_reasons(now, board)
+        if reasons and self.board.wheels is not None and not self.board.wheels.is_stop:
+            self._emergency_stop(now, reasons[0])
+
+    async def _path_step(self, tick: Tick) -> None:
+        frame = self.board.frame
+        if frame is None or frame.seq == self._last_path_seq:
+            return
+        self._last_path_seq = frame.seq
+        estimate = await self.runtime.compute("path", self.follower.estimate, frame)
+        now = self.runtime.now()
+        self.board.path = estimate
+        tick.input_age("frame", now - frame.t)
+        self.recorder.write("path", estimate.t, estimate)
+
+    async def _control_step(self, tick: Tick) -> None:
+        now = self.runtime.now()
+        board = self.board
+        if self._last_control_t is not None and board.command is not None:
+            board.odometry_m += abs(board.command.linear_m_s) * (now - self._last_control_t)
+        self._last_control_t = now
+        verdict = self.safety.check(now, board, self._feeding_health(), self.motor_link_ok)
+        board.verdict = verdict
+        path_command = self.tracker.propose(now, board.path)
+        command = self.arbiter.decide(now, verdict, path=path_command)
+        if not self.motors_enabled and not command.is_stop:
+            command = Command(now, 0.0, 0.0, "idle", "held")
+        for name in ("range", "frame", "path"):
+            value = getattr(board, name)
+            if value is not None:
+                tick.input_age(name, now - value.t)
+        self._apply(command)
+
+    async def _watchdog_step(self, tick: Tick) -> None:
+        if self.watchdog_hook is not None:
+            self.watchdog_hook()
+
+    # -- outputs ------------------------------------------------------------------------------
+    def _feeding_health(self) -> list[TaskHealth]:
+        start = self.loop.start_time or 0.0
+        return [
+            TaskHealth(t.name, t.alive, t.period_s, t.last_step_end, start)
+            for t in self.tasks
+            if t.name in FEEDS_SELECTOR
+        ]
+
+    def _note_stop(self, t: float, command: Command) -> None:
+        reason = f"{command.source}:{command.reason}" if command.is_stop else None
+        if reason != self._stopped_reason:
+            if reason is not None:
+                self.stop_events.append((t, reason))
+            self._stopped_reason = reason
+
+    def _apply(self, command: Command) -> None:
+        board = self.board
+        board.command = command
+        self._note_stop(command.t, command)
+        left, right = wheel_duties(command.linear_m_s, command.angular_rad_s, self.cfg.robot)
+        wheels = WheelCommand(command.t, left, right)
+        self.recorder.write("command", command.t, command)
+        try:
+            self.runtime.io_call(self.motors.drive, wheels)
+        except MotorLinkLost as exc:
+            if self.motor_link_ok:
+                log.error("motor link lost: %s", exc)
+            self.motor_link_ok = False
+            self.stop_motors()
+            wheels = WheelCommand(command.t, 0.0, 0.0)
+        if not self.motors.link_ok:
+            self.motor_link_ok = False
+        board.wheels = wheels
+
+    def _emergency_stop(self, now: float, reason: str) -> None:
+        command = Command(now, 0.0, 0.0, "safety", reason)
+        self.arbiter.decide(now, SafetyVerdict(now, (reason,)))
+        self._apply(command)
+
+    def stop_motors(self) -> None:
+        """Command zero on the motors; safe to call at any time, from any exit path."""
+        self.runtime.io_call(self.motors.stop)
+        now = self.runtime.now() if self.runtime._loop is not None else 0.0
+        self.board.wheels = WheelCommand(now, 0.0, 0.0)
+
+    # -- running ------------------------------------------------------------------------------
+    async def run(self, duration_s: float | None = None) -> str:
+        return await self.loop.run(duration_s)

@@ -1,0 +1,173 @@
+"""``robot``: the one command. ``main(argv) -> int``; bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from robot.errors import UsageError
+
+log = logging.getLogger("robot")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, status 2, like every other usage error
+        raise UsageError(message)
+
+
+def _positive_float(name: str):  # type: ignore[no-untyped-def]
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"`{name}` must be a number; got {text!r}") from None
+        return value
+
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="robot", description="Visual indoor navigation firmware for a Raspberry Pi 4 robot.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    sim = sub.add_parser("sim", help="drive the simulated robot on a world (virtual time)")
+    sim.add_argument("--world", default="office", help="bundled world name or path to a world TOML (default: office)")
+    sim.add_argument("--duration", type=_positive_float("--duration"), default=60.0, help="sim seconds (default 60)")
+    sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sim.add_argument("--out", type=Path, default=None, help="run folder (default runs/<UTC time>-<world>)")
+    sim.add_argument(
+        "--device-speed", default="1", help="'1' (this machine), 'pi4' (documented preset) or a slow-down factor"
+    )
+    sim.add_argument("--realtime", action="store_true", help="pace the virtual clock at wall-clock speed")
+    sim.add_argument(
+        "--charge", choices=("model", "measured"), default="model",
+        help="charge compute from the cost model (reproducible, default) or from measured wall time",
+    )
+    sim.add_argument("--config", type=Path, default=None, help="config TOML over the defaults")
+    sim.add_argument(
+        "--fault", action="append", default=[], metavar="NAME@START[:END]",
+        help="inject a fault, e.g. camera_black@10:12, sonar_no_echo@5, kill:path@8, slow:path@3:6",
+    )
+    sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sim.add_argument("--no-progress", action="store_true", help="no progress line")
+    sim.add_argument("--json", action="store_true", help="print summary.json to stdout")
+
+    bench = sub.add_parser("bench", help="measure costs on this machine")
+    bench_sub = bench.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
+    tasks = bench_sub.add_parser("tasks", help="per-task step costs for the simulation's cost model")
+    tasks.add_argument("--world", default="office")
+    tasks.add_argument("--duration", type=_positive_float("--duration"), default=30.0)
+    tasks.add_argument("--seed", type=int, default=0)
+    tasks.add_argument("--write", type=Path, default=None, help="write the cost model TOML here")
+    tasks.add_argument("--json", action="store_true")
+    return parser
+
+
+def _configure_logging(debug: bool) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if debug else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from robot.sim import FaultWindow, SimOptions, default_out_dir, run_sim, write_run
+
+    options = SimOptions(
+        world=args.world,
+        duration_s=args.duration,
+        seed=args.seed,
+        out=args.out,
+        device_speed=args.device_speed,
+        realtime=args.realtime,
+        charge=args.charge,
+        config=args.config,
+        faults=[FaultWindow.parse(f) for f in args.fault],
+        progress=not args.no_progress,
+        plots=not args.no_plots,
+    )
+    run = run_sim(options)
+    out = args.out or default_out_dir(args.world)
+    summary = write_run(run, out, plots=not args.no_plots)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_table(summary))
+        print(f"run folder: {out}")
+    if run.stop_reason in ("SIGTERM", "SIGHUP", "SIGINT"):
+        import signal
+
+        return 128 + int(getattr(signal, run.stop_reason))
+    return 0
+
+
+def format_table(summary: dict) -> str:  # type: ignore[type-arg]
+    lat = summary["latency_ms"]
+    loop = summary["loop"]
+    rows = [
+        ("world / seed", f"{summary['world']} / {summary['seed']}"),
+        ("sim time / wall", f"{summary['duration_s']:.1f} s / {summary['wall_s']:.1f} s (x{summary['realtime_factor']})"),
+        ("device speed", f"{summary['device_speed']['name']} (charge: {summary['charge']})"),
+        ("distance / along tape", f"{summary['distance_m']:.2f} m / {summary['path_progress_m']:.2f} of {summary['path_length_m']:.2f} m"),
+        ("path error mean / p95", f"{summary['path_error_m']['mean']} / {summary['path_error_m']['p95']} m"),
+        ("collisions", str(summary["collisions"])),
+        ("min clearance", f"{summary['min_clearance_m']} m"),
+        ("goal reached", str(summary["goal_reached"])),
+        ("overruns / jitter p99", f"{loop['overruns']} / {loop['jitter_ms_p99']} ms"),
+        ("frame->command p99", f"{lat['frame_to_command_p99']} ms"),
+        ("obstacle->stop max", f"{lat['obstacle_to_stop_max']} ms ({lat['obstacle_events']} events)"),
+        ("safety stops", f"{summary['safety']['stops']} {summary['safety']['reasons']}"),
+        ("ended by", summary["stop_reason"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from robot.bench import bench_tasks
+
+    result = bench_tasks(world=args.world, duration_s=args.duration, seed=args.seed, write=args.write)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for name, row in result["tasks"].items():
+            print(f"  {name:<10} loop {row['loop_ms']:.4f} ms  compute {row['compute_ms']:.4f} ms  (n={row['steps']})")
+        if args.write:
+            print(f"cost model written to {args.write}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    _configure_logging(debug)
+    try:
+        args = build_parser().parse_args(argv)
+        if args.command == "sim":
+            return _cmd_sim(args)
+        if args.command == "bench":
+            return _cmd_bench(args)
+        raise UsageError(f"unknown command {args.command!r}")
+    except UsageError as exc:
+        if debug:
+            raise
+        print(f"robot: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("robot: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # stdout closed early (e.g. piped into head): nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,247 @@
+"""Configuration: TOML loaded into frozen dataclasses, every key checked.
+
+Unknown keys are errors with a "did you mean" hint; every value is checked against its type
+and its allowed range or choices, and the error names the file, the key, the bad value and
+what is allowed (after picamera2's configuration checks and pywt's messages). The defaults
+below are the configuration; a file only overrides what it names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from robot.errors import ConfigError
+
+
+def _num(lo: float, hi: float, *, unit: str = "") -> dict[str, Any]:
+    return {"bounds": (lo, hi), "unit": unit}
+
+
+def _choice(*choices: str) -> dict[str, Any]:
+    return {"choices": tuple(sorted(choices))}
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Task rates (DESIGN.md section 4) and the compute pool."""
+
+    camera_hz: float = field(default=30.0, metadata=_num(1, 120, unit="Hz"))
+    sonar_hz: float = field(default=16.0, metadata=_num(1, 16.67, unit="Hz"))
+    path_hz: float = field(default=15.0, metadata=_num(1, 60, unit="Hz"))
+    control_hz: float = field(default=20.0, metadata=_num(5, 100, unit="Hz"))
+    watchdog_hz: float = field(default=2.0, metadata=_num(0.5, 20, unit="Hz"))
+    workers: int = field(default=2, metadata=_num(1, 8))
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The stop rules of DESIGN.md section 5."""
+
+    #: stop when the range ahead (from the sonar's face) is below this
+    stop_distance_m: float = field(default=0.25, metadata=_num(0.05, 2.0, unit="m"))
+    #: an obstacle stop clears only above stop distance + this margin
+    resume_margin_m: float = field(default=0.05, metadata=_num(0.0, 1.0, unit="m"))
+    #: below this range the speed is scaled down towards the stop distance
+    slow_distance_m: float = field(default=0.7, metadata=_num(0.1, 4.0, unit="m"))
+    #: a range reading older than this many sonar periods is stale
+    range_stale_periods: float = field(default=3.0, metadata=_num(1.5, 10))
+    #: a frame older than this many camera periods is stale
+    frame_stale_periods: float = field(default=3.0, metadata=_num(1.5, 10))
+    #: a valid echo vouches for the space ahead for at most this long
+    echo_hold_s: float = field(default=1.0, metadata=_num(0.1, 5.0, unit="s"))
+    #: a frame whose mean luma is below this is treated as no picture (covered or dead sensor)
+    black_frame_luma: float = field(default=8.0, metadata=_num(0, 128))
+    #: the control task stops the robot if a task that feeds it has not finished a step for
+    #: this many of its periods
+    task_stall_periods: float = field(default=4.0, metadata=_num(1.5, 20))
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Speeds and the path-tracking controller (pure pursuit on the ground plane)."""
+
+    cruise_m_s: float = field(default=0.25, metadata=_num(0.02, 1.0, unit="m/s"))
+    slow_m_s: float = field(default=0.10, metadata=_num(0.01, 0.5, unit="m/s"))
+    max_angular_rad_s: float = field(default=2.5, metadata=_num(0.1, 10.0, unit="rad/s"))
+    #: look-ahead distance of the pure-pursuit target on the tape
+    lookahead_m: float = field(default=0.35, metadata=_num(0.1, 2.0, unit="m"))
+    #: lateral speed reduction: v = cruise / (1 + curvature_slowdown * |curvature|)
+    curvature_slowdown: float = field(default=0.25, metadata=_num(0, 10.0, unit="m"))
+    #: accelerate no faster than this (stops are immediate)
+    max_accel_m_s2: float = field(default=1.0, metadata=_num(0.05, 10.0, unit="m/s^2"))
+    #: keep the last path command this long when the tape is lost for a moment
+    path_hold_s: float = field(default=0.25, metadata=_num(0.0, 2.0, unit="s"))
+
+
+@dataclass(frozen=True)
+class PathConfig:
+    """Baseline tape follower: a colour threshold in the lower image (OpenCV HSV, H in 0..179)."""
+
+    hsv_low: tuple[int, int, int] = field(default=(85, 120, 60), metadata={"item_bounds": (0, 255)})
+    hsv_high: tuple[int, int, int] = field(default=(130, 255, 255), metadata={"item_bounds": (0, 255)})
+    #: rows above this fraction of the image height are ignored (walls, horizon)
+    roi_top: float = field(default=0.45, metadata=_num(0.0, 0.95))
+    #: fewer tape pixels than this in the region of interest means "no tape"
+    min_pixels: int = field(default=60, metadata=_num(1, 100000))
+    #: tape pixels are considered up to this distance ahead on the floor
+    max_range_m: float = field(default=1.6, metadata=_num(0.2, 10.0, unit="m"))
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Geometry and motor calibration of the robot (``robot calibrate`` writes these)."""
+
+    wheel_base_m: float = field(default=0.15, metadata=_num(0.05, 1.0, unit="m"))
+    max_wheel_speed_m_s: float = field(default=0.6, metadata=_num(0.05, 5.0, unit="m/s"))
+    camera_height_m: float = field(default=0.12, metadata=_num(0.02, 2.0, unit="m"))
+    camera_pitch_deg: float = field(default=20.0, metadata=_num(-10, 80, unit="deg"))
+    camera_x_m: float = field(default=0.07, metadata=_num(-0.5, 0.5, unit="m"))
+    camera_hfov_deg: float = field(default=62.2, metadata=_num(20, 170, unit="deg"))
+    camera_vfov_deg: float = field(default=48.8, metadata=_num(15, 140, unit="deg"))
+    camera_width_px: int = field(default=320, metadata=_num(64, 4096))
+    camera_height_px: int = field(default=240, metadata=_num(48, 4096))
+    sonar_x_m: float = field(default=0.09, metadata=_num(-0.5, 0.5, unit="m"))
+    #: duty below which the wheels do not turn (compensated by the wheel mapping)
+    motor_dead_band: float = field(default=0.10, metadata=_num(0.0, 0.5))
+    #: per-side gain trims (1 = no trim)
+    trim_left: float = field(default=1.0, metadata=_num(0.5, 1.5))
+    trim_right: float = field(default=1.0, metadata=_num(0.5, 1.5))
+
+
+@dataclass(frozen=True)
+class DriversConfig:
+    """Which backend each device uses, and its pins or port."""
+
+    camera: str = field(default="picamera2", metadata=_choice("picamera2", "sim", "video"))
+    sonar: str = field(default="hcsr04", metadata=_choice("hcsr04", "sim"))
+    motors: str = field(default="gpio", metadata=_choice("gpio", "serial", "sim"))
+    video_path: str = ""
+    sonar_trigger_pin: int = field(default=23, metadata=_num(0, 27))
+    sonar_echo_pin: int = field(default=24, metadata=_num(0, 27))
+    gpio_motor_kind: str = field(default="robot", metadata=_choice("robot", "phase_enable"))
+    left_motor_pins: tuple[int, int] = field(default=(17, 18), metadata={"item_bounds": (0, 27)})
+    right_motor_pins: tuple[int, int] = field(default=(22, 27), metadata={"item_bounds": (0, 27)})
+    serial_url: str = "/dev/serial0"
+    serial_baudrate: int = field(default=115200, metadata=_num(1200, 4_000_000))
+
+
+@dataclass(frozen=True)
+class Config:
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    path: PathConfig = field(default_factory=PathConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    drivers: DriversConfig = field(default_factory=DriversConfig)
+
+    def replace(self, section: str, **changes: Any) -> Config:
+        return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
+
+
+# -- loading ----------------------------------------------------------------------------------
+
+
+def load_config(path: str | Path | None = None, *, overrides: dict[str, Any] | None = None) -> Config:
+    """Load ``path`` (TOML) over the defaults; ``None`` gives the defaults."""
+    data: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        source = str(path)
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{source}: config file not found") from None
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{source}: cannot read config: {exc}") from None
+    if overrides:
+        for dotted, value in overrides.items():
+            section, _, key = dotted.partition(".")
+            data.setdefault(section, {})[key] = value
+    return _build(Config, data, source, "")
+
+
+def _did_you_mean(name: str, allowed: list[str]) -> str:
+    close = difflib.get_close_matches(name, allowed, n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _build(cls: type, data: Any, source: str, prefix: str) -> Any:
+    where = prefix.rstrip(".") or "top level"
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: {where} must be a table; got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    for key in data:
+        if key not in fields:
+            allowed = sorted(fields)
+            raise ConfigError(
+                f"{source}: unknown key {prefix}{key!r}{_did_you_mean(key, allowed)}; "
+                f"allowed in {where}: {', '.join(allowed)}"
+            )
+    values = {}
+    for name, f in fields.items():
+        if name not in data:
+            continue
+        hint = hints[name]
+        key = f"{prefix}{name}"
+        if dataclasses.is_dataclass(hint):
+            values[name] = _build(hint, data[name], source, f"{key}.")
+        else:
+            values[name] = _check_value(hint, f.metadata, data[name], source, key)
+    return cls(**values)
+
+
+def _check_value(hint: Any, meta: Any, value: Any, source: str, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        item_types = typing.get_args(hint)
+        if not isinstance(value, list | tuple) or len(value) != len(item_types):
+            raise ConfigError(f"{source}: `{key}` must be a list of {len(item_types)} numbers; got {value!r}")
+        lo, hi = meta.get("item_bounds", (-math.inf, math.inf))
+        out = []
+        for i, (item, item_type) in enumerate(zip(value, item_types, strict=True)):
+            out.append(_check_scalar(item_type, {"bounds": (lo, hi)}, item, source, f"{key}[{i}]"))
+        return tuple(out)
+    if isinstance(hint, types.UnionType):
+        raise ConfigError(f"{source}: `{key}` has an unsupported type")  # not used by Config
+    return _check_scalar(hint, meta, value, source, key)
+
+
+def _check_scalar(hint: Any, meta: Any, value: Any, source: str, key: str) -> Any:
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: `{key}` must be true or false; got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: `{key}` must be a string; got {value!r}")
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(
+                f"{source}: `{key}` must be one of {', '.join(repr(c) for c in choices)}; "
+                f"got {value!r}{_did_you_mean(value, list(choices))}"
+            )
+        return value
+    if hint in (int, float):
+        ok_type = isinstance(value, int) if hint is int else isinstance(value, int | float)
+        lo, hi = meta.get("bounds", (-math.inf, math.inf))
+        unit = f" {meta['unit']}" if meta.get("unit") else ""
+        kind = "an integer" if hint is int else "a number"
+        if isinstance(value, bool) or not ok_type or not math.isfinite(value) or not (lo <= value <= hi):
+            raise ConfigError(f"{source}: `{key}` must be {kind} in [{lo:g}, {hi:g}]{unit}; got {value!r}")
+        return hint(value)
+    raise ConfigError(f"{source}: `{key}` has an unsupported type {hint!r}")
+
+
+def sim_config(base: Config | None = None) -> Config:
+    """``base`` with every driver switched to its simulated twin."""
+    base = base or Config()
+    return base.replace("drivers", camera="sim", sonar="sim", motors="sim")
