@@ -88,7 +88,7 @@ class PathConfig:
     hsv_low: tuple[int, int, int] = field(default=(85, 120, 60), metadata={"item_bounds": (0, 255)})
     hsv_high: tuple[int, int, int] = field(default=(130, 255, 255), metadata={"item_bounds": (0, 255)})
     #: rows above this fraction of the image height are ignored (walls, horizon)
-    roi_top: float = field(default=0.45, metadata=_num(0.0, 0.95))
+    roi_top: float = field(default=0.2, metadata=_num(0.0, 0.95))
     #: fewer tape pixels than this in the region of interest means "no tape"
     min_pixels: int = field(default=60, metadata=_num(1, 100000))
     #: tape pixels are considered up to this distance ahead on the floor
@@ -183,7 +183,7 @@ def _build(cls: type, data: Any, source: str, prefix: str) -> Any:
         if key not in fields:
             allowed = sorted(fields)
             raise ConfigError(
-                f"{source}: unknown key {prefix}{key!r}{_did_you_mean(key, allowed)}; "
+                f"{source}: unknown key '{prefix}{key}'{_did_you_mean(key, allowed)}; "
                 f"allowed in {where}: {', '.join(allowed)}"
             )
     values = {}

@@ -123,8 +123,9 @@ class Arbiter:
         if cap is not None and v > cap:
             w *= cap / v
             v = cap
-        if self._t is not None and v > self._linear:
-            v_max = self._linear + self.cfg.max_accel_m_s2 * max(0.0, now - self._t)
+        if v > self._linear:
+            elapsed = max(0.0, now - self._t) if self._t is not None else 0.0
+            v_max = self._linear + self.cfg.max_accel_m_s2 * elapsed
             if v > v_max:
                 w *= v_max / v if v > 0 else 1.0
                 v = v_max
