@@ -66,7 +66,7 @@ class ColourPathFollower:
         x = self.floor_x[rows, cols]
         y = self.floor_y[rows, cols]
         dist = np.hypot(x, y)
-        visible = float(np.percentile(dist, 98))
+        visible = float(dist.max())
         reach = min(self.lookahead_m, visible)
         band = np.abs(dist - reach) < 0.05
         if np.count_nonzero(band) < 5:
