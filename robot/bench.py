@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import io
 import platform
-import statistics
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from robot.loop import CostModel, TaskCost
+import numpy as np
+
+from robot.loop import COST_PERCENTILES, CostModel, TaskCost
 
 
 def bench_tasks(*, world: str, duration_s: float, seed: int, write: Path | None) -> dict[str, Any]:
@@ -31,18 +32,33 @@ def bench_tasks(*, world: str, duration_s: float, seed: int, write: Path | None)
         loop_s = kinds.get("loop", [])
         compute_s = kinds.get("compute", [])
         cost = TaskCost(
-            loop_ms=statistics.median(loop_s) * 1e3 if loop_s else 0.0,
-            compute_ms=statistics.median(compute_s) * 1e3 if compute_s else 0.0,
+            loop_ms=float(np.median(loop_s)) * 1e3 if loop_s else 0.0,
+            compute_ms=float(np.median(compute_s)) * 1e3 if compute_s else 0.0,
+            loop_quantiles=_quantiles_ms(loop_s),
+            compute_quantiles=_quantiles_ms(compute_s),
         )
         tasks[name] = cost
-        rows[name] = {"loop_ms": cost.loop_ms, "compute_ms": cost.compute_ms, "steps": len(loop_s)}
+        rows[name] = {
+            "loop_ms": cost.loop_ms,
+            "loop_p99_ms": cost.loop_quantiles[-1] if cost.loop_quantiles else 0.0,
+            "compute_ms": cost.compute_ms,
+            "compute_p99_ms": cost.compute_quantiles[-1] if cost.compute_quantiles else 0.0,
+            "steps": len(loop_s),
+        }
     model = CostModel(tasks=tasks, source="bench")
     if write is not None:
         header = (
             "Per-task step costs on the machine that ran `robot bench tasks` (medians, ms).\n"
             f"Measured {datetime.now(UTC):%Y-%m-%d} on {platform.machine()} {platform.processor() or ''}".rstrip()
             + f", world {world}, {duration_s:g} s, seed {seed}.\n"
-            "loop_ms: work on the loop thread; compute_ms: jobs on the compute pool."
+            "loop_ms: work on the loop thread; compute_ms: jobs on the compute pool; *_quantiles at\n"
+            f"percentiles {', '.join(f'{p:g}' for p in COST_PERCENTILES)}."
         )
         write.write_text(model.dumps(header))
     return {"world": world, "duration_s": duration_s, "tasks": rows}
+
+
+def _quantiles_ms(samples_s: list[float]) -> tuple[float, ...]:
+    if len(samples_s) < 20:
+        return ()
+    return tuple(float(v) * 1e3 for v in np.percentile(samples_s, COST_PERCENTILES))

@@ -138,7 +138,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
     else:
         for name, row in result["tasks"].items():
-            print(f"  {name:<10} loop {row['loop_ms']:.4f} ms  compute {row['compute_ms']:.4f} ms  (n={row['steps']})")
+            print(
+                f"  {name:<10} loop {row['loop_ms']:.4f} ms (p99 {row['loop_p99_ms']:.4f})  "
+                f"compute {row['compute_ms']:.4f} ms (p99 {row['compute_p99_ms']:.4f})  n={row['steps']}"
+            )
         if args.write:
             print(f"cost model written to {args.write}")
     return 0

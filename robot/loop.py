@@ -100,12 +100,30 @@ def parse_device_speed(text: str) -> DeviceSpeed:
 # -- cost model -------------------------------------------------------------------------------
 
 
+#: percentiles at which the cost model keeps each task's distribution of step costs
+COST_PERCENTILES: tuple[float, ...] = (1.0, 5.0, 25.0, 50.0, 75.0, 95.0, 99.0)
+
+
 @dataclass(frozen=True, slots=True)
 class TaskCost:
-    """Median cost of one step of a task on this machine, in milliseconds."""
+    """Cost of one step of a task on this machine, in milliseconds.
+
+    ``loop_ms`` / ``compute_ms`` are medians; the optional ``*_quantiles`` hold the measured
+    distribution at :data:`COST_PERCENTILES`, from which each step's charge is drawn with the
+    run's seeded generator (so the tail of the timing is charged, reproducibly).
+    """
 
     loop_ms: float = 0.0
     compute_ms: float = 0.0
+    loop_quantiles: tuple[float, ...] = ()
+    compute_quantiles: tuple[float, ...] = ()
+
+    def sample_ms(self, kind: str, rng: np.random.Generator | None) -> float:
+        quantiles = self.loop_quantiles if kind == "loop" else self.compute_quantiles
+        median = self.loop_ms if kind == "loop" else self.compute_ms
+        if not quantiles or rng is None:
+            return median
+        return float(np.interp(rng.uniform(COST_PERCENTILES[0], COST_PERCENTILES[-1]), COST_PERCENTILES, quantiles))
 
 
 @dataclass(frozen=True)
@@ -124,21 +142,31 @@ class CostModel:
             data = tomllib.loads(path.read_text())
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"{path}: cannot read the cost model: {exc}") from exc
+        keys = ("compute_ms", "compute_ms_quantiles", "loop_ms", "loop_ms_quantiles")
         tasks: dict[str, TaskCost] = {}
         for name, entry in data.get("tasks", {}).items():
             if not isinstance(entry, dict):
                 raise ConfigError(f"{path}: tasks.{name} must be a table; got {entry!r}")
-            unknown = set(entry) - {"loop_ms", "compute_ms"}
+            unknown = set(entry) - set(keys)
             if unknown:
                 raise ConfigError(
-                    f"{path}: tasks.{name}: unknown key {sorted(unknown)[0]!r}; allowed: compute_ms, loop_ms"
+                    f"{path}: tasks.{name}: unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(keys)}"
                 )
-            values = {}
+            values: dict[str, Any] = {}
             for key in ("loop_ms", "compute_ms"):
-                value = entry.get(key, 0.0)
-                if not (isinstance(value, int | float) and math.isfinite(value) and 0 <= value < 1000):
-                    raise ConfigError(f"{path}: tasks.{name}.{key} must be in [0, 1000) ms; got {value!r}")
-                values[key] = float(value)
+                values[key] = _cost_ms(path, f"tasks.{name}.{key}", entry.get(key, 0.0))
+                qkey = f"{key}_quantiles"
+                if qkey in entry:
+                    q = entry[qkey]
+                    if not isinstance(q, list) or len(q) != len(COST_PERCENTILES):
+                        raise ConfigError(
+                            f"{path}: tasks.{name}.{qkey} must list {len(COST_PERCENTILES)} values "
+                            f"(percentiles {', '.join(f'{p:g}' for p in COST_PERCENTILES)}); got {q!r}"
+                        )
+                    q = tuple(_cost_ms(path, f"tasks.{name}.{qkey}", v) for v in q)
+                    if list(q) != sorted(q):
+                        raise ConfigError(f"{path}: tasks.{name}.{qkey} must be non-decreasing; got {list(q)}")
+                    values[key.replace("_ms", "_quantiles")] = q
             tasks[name] = TaskCost(**values)
         return cls(tasks=tasks, source=str(path))
 
@@ -146,8 +174,21 @@ class CostModel:
         lines = [f"# {line}" for line in header.splitlines()]
         for name in sorted(self.tasks):
             cost = self.tasks[name]
-            lines += ["", f"[tasks.{name}]", f"loop_ms = {cost.loop_ms:.4f}", f"compute_ms = {cost.compute_ms:.4f}"]
+            lines += ["", f"[tasks.{name}]"]
+            for key, median, quantiles in (
+                ("loop_ms", cost.loop_ms, cost.loop_quantiles),
+                ("compute_ms", cost.compute_ms, cost.compute_quantiles),
+            ):
+                lines.append(f"{key} = {median:.4f}")
+                if quantiles:
+                    lines.append(f"{key}_quantiles = [{', '.join(f'{v:.4f}' for v in quantiles)}]")
         return "\n".join(lines) + "\n"
+
+
+def _cost_ms(path: Path, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value) and 0 <= value < 1000):
+        raise ConfigError(f"{path}: {key} must be in [0, 1000) ms; got {value!r}")
+    return float(value)
 
 
 DEFAULT_COSTS_PATH = Path(__file__).with_name("costs.toml")
@@ -233,6 +274,7 @@ class Runtime:
         device: DeviceSpeed = DEVICE_PRESETS["1"],
         charge: ChargeMode = "model",
         costs: CostModel | None = None,
+        seed: int = 0,
     ) -> None:
         if charge not in CHARGE_MODES:
             raise ConfigError(f"`--charge` must be one of {', '.join(CHARGE_MODES)}; got {charge!r}")
@@ -241,6 +283,8 @@ class Runtime:
         self.device = device
         self.charge = charge
         self.costs = costs if costs is not None else default_cost_model()
+        #: draws each step's modelled cost from the task's measured distribution
+        self.rng = np.random.default_rng(seed)
         self.workers = workers
         self.pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._clock: VirtualClock | None = None
@@ -277,7 +321,8 @@ class Runtime:
     def charge_loop_model(self, task: str) -> None:
         """Charge a step's modelled loop-thread cost (model mode, at the start of the step)."""
         if self._clock is not None and self.charge == "model":
-            seconds = self.costs.cost(task).loop_ms * 1e-3 * self.device.python * self.slowdown.get(task, 1.0)
+            seconds = self.costs.cost(task).sample_ms("loop", self.rng) * 1e-3
+            seconds *= self.device.python * self.slowdown.get(task, 1.0)
             if seconds > 0:
                 self._clock.busy(seconds)
 
@@ -315,7 +360,7 @@ class Runtime:
         done: float | None = None
         if self.charge == "model":
             # reserve the virtual worker now, so the outcome does not depend on thread timing
-            done = self._reserve_worker(submitted, self.costs.cost(task).compute_ms * 1e-3 * slow)
+            done = self._reserve_worker(submitted, self.costs.cost(task).sample_ms("compute", self.rng) * 1e-3 * slow)
         clock.jobs_in_flight += 1
         try:
             result = await loop.run_in_executor(self.pool, job)
@@ -382,7 +427,7 @@ class _Timed:
             self.wall_s += time.perf_counter() - t0
             try:
                 send_value, throw = (yield yielded), None
-            except BaseException as exc:  # delivered into the wrapped coroutine (e.g. cancellation)
+            except BaseException as exc:  # noqa: BLE001 - thrown into the wrapped coroutine (e.g. cancellation), not handled here
                 send_value, throw = None, exc
 
 

@@ -209,7 +209,7 @@ def run_sim(
             camera = SimCamera(world, faults, seed=seed * 4 + 1)
             sonar = SimSonar(world, faults, seed=seed * 4 + 2)
             motors = SimMotors(world, faults)
-            runtime = Runtime(workers=cfg.loop.workers, device=device, charge=options.charge)
+            runtime = Runtime(workers=cfg.loop.workers, device=device, charge=options.charge, seed=seed)
             fw = Firmware(cfg, camera=camera, sonar=sonar, motors=motors, runtime=runtime, recorder=recorder)
             stop_distance = cfg.safety.stop_distance_m
 

@@ -71,7 +71,7 @@ def summarize(run: SimRun) -> dict[str, Any]:
     path_points = [tuple(p) for p in spec.path.points]
     errors = [s[4] for s in run.truth]
     progress = 0.0
-    for _t, x, y, _yaw, err, _r in run.truth:
+    for _t, x, y, _yaw, _err, _r in run.truth:
         along, d = arc_length_progress(path_points, x, y)
         if d <= 0.15:
             progress = max(progress, along)
