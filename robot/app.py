@@ -14,6 +14,7 @@ loop, and the motors' own ``close`` stops them again).
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import Callable
 
@@ -76,6 +77,8 @@ class Firmware:
         self._last_control_t: float | None = None
         lp = cfg.loop
         sonar_period = max(1.0 / lp.sonar_hz, sonar.min_period_s)
+        #: longest wait for one ping's reading (an HC-SR04 answers within ~40 ms)
+        self._sonar_timeout_s = 4 * sonar_period
         self.tasks = [
             PeriodicTask("camera", 1.0 / lp.camera_hz, self._camera_step, phase_s=0.002),
             PeriodicTask("sonar", sonar_period, self._sonar_step, phase_s=0.0),
@@ -98,7 +101,13 @@ class Firmware:
         tick.input_age("frame", now - frame.t)
 
     async def _sonar_step(self, tick: Tick) -> None:
-        reading: Range = await self.runtime.io(self.sonar.measure())
+        try:
+            async with asyncio.timeout(self._sonar_timeout_s):
+                reading: Range = await self.runtime.io(self.sonar.measure())
+        except TimeoutError:
+            # a driver call that hangs must not hang the task: the reading is a failure
+            log.warning("sonar: no reading within %.3f s", self._sonar_timeout_s)
+            reading = Range(self.runtime.now(), RangeState.FAILED)
         now = self.runtime.now()
         board = self.board
         board.range = reading
@@ -155,11 +164,14 @@ class Firmware:
         ]
 
     def _note_stop(self, t: float, command: Command) -> None:
-        reason = f"{command.source}:{command.reason}" if command.is_stop else None
-        if reason != self._stopped_reason:
-            if reason is not None:
-                self.stop_events.append((t, reason))
-            self._stopped_reason = reason
+        """Count stop episodes: one per transition from moving to stopped, named by the reason
+        the arbiter gave when it began (``source:reason``)."""
+        if command.is_stop:
+            if self._stopped_reason is None:
+                self._stopped_reason = f"{command.source}:{command.reason}"
+                self.stop_events.append((t, self._stopped_reason))
+        else:
+            self._stopped_reason = None
 
     def _apply(self, command: Command) -> None:
         board = self.board

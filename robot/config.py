@@ -57,8 +57,9 @@ class SafetyConfig:
     frame_stale_periods: float = field(default=3.0, metadata=_num(1.5, 10))
     #: a valid echo vouches for the space ahead for at most this long
     echo_hold_s: float = field(default=1.0, metadata=_num(0.1, 5.0, unit="s"))
-    #: a frame whose mean luma is below this is treated as no picture (covered or dead sensor)
-    black_frame_luma: float = field(default=8.0, metadata=_num(0, 128))
+    #: a frame whose mean luma is below this is treated as no picture (covered or dead sensor;
+    #: video-range YUV puts black at 16, a dim room at 40-60)
+    black_frame_luma: float = field(default=24.0, metadata=_num(0, 128))
     #: the control task stops the robot if a task that feeds it has not finished a step for
     #: this many of its periods
     task_stall_periods: float = field(default=4.0, metadata=_num(1.5, 20))

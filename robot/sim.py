@@ -37,8 +37,8 @@ FAULTS: tuple[str, ...] = (
     "sonar_no_echo",
     "sonar_stall",
 )
-#: tasks that can be slowed with ``--fault slow:TASK@START[:END]`` (x20 charge) or killed
-#: with ``--fault kill:TASK@START``
+#: tasks that can be slowed with ``--fault slow:TASK[*FACTOR]@START[:END]`` (every charge of
+#: the task multiplied by FACTOR, default 20) or killed with ``--fault kill:TASK@START``
 TASK_FAULTS = ("kill", "slow")
 
 
@@ -56,6 +56,14 @@ class FaultWindow:
         allowed = ", ".join(FAULTS + tuple(f"{k}:TASK" for k in TASK_FAULTS))
         if not at or (name not in FAULTS and not (kind in TASK_FAULTS and task)):
             raise UsageError(f"`--fault` must be NAME@START[:END] with NAME one of {allowed}; got {text!r}")
+        if kind == "slow" and "*" in task:
+            task_name, _, factor = task.partition("*")
+            try:
+                ok = bool(task_name) and 1.0 <= float(factor) <= 1000.0
+            except ValueError:
+                ok = False
+            if not ok:
+                raise UsageError(f"`--fault slow:TASK*FACTOR` needs FACTOR in [1, 1000]; got {text!r}")
         start, _, end = window.partition(":")
         try:
             start_s = float(start)
@@ -156,10 +164,11 @@ class _Progress:
                 self.stream.write("\r" + line)
                 self.stream.flush()
                 self._last_wall = wall
-        elif force or t - self._last_line_t >= 10.0:
+        elif force or wall - self._last_wall >= 1.0 or t - self._last_line_t >= 10.0:
             self.stream.write(line + "\n")
             self.stream.flush()
             self._last_line_t = t
+            self._last_wall = wall
 
     def close(self) -> None:
         if self.tty:
@@ -283,8 +292,9 @@ def run_sim(
 def _set_fault(fw: Firmware, faults: Any, name: str, on: bool) -> None:
     kind, _, task = name.partition(":")
     if kind == "slow":
+        task, _, factor = task.partition("*")
         if on:
-            fw.runtime.slowdown[task] = 20.0
+            fw.runtime.slowdown[task] = float(factor) if factor else 20.0
         else:
             fw.runtime.slowdown.pop(task, None)
     elif kind == "kill":

@@ -437,6 +437,8 @@ class SimWorld:
             self._movers.append((int(m.body_mocapid[body_id]), obstacle))
         #: how long each walker has held still to let the robot by (its schedule runs late)
         self._mover_delay_s = [0.0] * len(self._movers)
+        #: obstacles held in place by :meth:`pin_obstacle`
+        self._pinned: dict[str, tuple[float, float]] = {}
 
         self._ray_local = sonar_ray_directions(self.body.sonar_cone_deg)
         n = len(self._ray_local)
@@ -577,6 +579,10 @@ class SimWorld:
         mj, m, d = self._mj, self._model, self._data
         t_next = d.time + self._dt
         for i, (mocap_id, obstacle) in enumerate(self._movers):
+            pinned = self._pinned.get(obstacle.name)
+            if pinned is not None:
+                d.mocap_pos[mocap_id, 0], d.mocap_pos[mocap_id, 1] = pinned
+                continue
             x, y = obstacle.position_at(t_next - self._mover_delay_s[i])
             if obstacle.yield_m > 0 and self._must_yield(mocap_id, obstacle, x, y):
                 self._mover_delay_s[i] += self._dt
@@ -847,6 +853,23 @@ class SimWorld:
         self._mj.mj_forward(self._model, d)
         self._prev_xy = (x, y)
         self._synced = True
+
+    def pin_obstacle(self, name: str, x: float | None, y: float | None = None) -> None:
+        """Hold the moving obstacle ``name`` at (x, y) from now on, whatever its schedule
+        (scenario set-up: "an obstacle appears in front of the robot"); ``x=None`` releases it."""
+        self._check_open()
+        names = [obstacle.name for _mocap, obstacle in self._movers]
+        if name not in names:
+            raise DriverConfigError("name", name, f"one of the moving obstacles {sorted(names)}")
+        if x is None:
+            self._pinned.pop(name, None)
+            return
+        if y is None or not (math.isfinite(x) and math.isfinite(y)):
+            raise DriverConfigError("(x, y)", (x, y), "finite coordinates in metres")
+        self._pinned[name] = (float(x), float(y))
+        mocap_id = self._movers[names.index(name)][0]
+        self._data.mocap_pos[mocap_id, 0:2] = (x, y)
+        self._mj.mj_forward(self._model, self._data)
 
     @property
     def model(self) -> mujoco.MjModel:
