@@ -31,7 +31,7 @@ def _choice(*choices: str) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Task rates (DESIGN.md section 4) and the compute pool."""
+    """Task rates (docs/architecture.md) and the compute pool."""
 
     camera_hz: float = field(default=30.0, metadata=_num(1, 120, unit="Hz"))
     sonar_hz: float = field(default=16.0, metadata=_num(1, 16.67, unit="Hz"))
@@ -43,7 +43,7 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """The stop rules of DESIGN.md section 5."""
+    """The stop rules (docs/safety.md)."""
 
     #: stop when the range ahead (from the sonar's face) is below this
     stop_distance_m: float = field(default=0.25, metadata=_num(0.05, 2.0, unit="m"))
@@ -246,3 +246,40 @@ def sim_config(base: Config | None = None) -> Config:
     """``base`` with every driver switched to its simulated twin."""
     base = base or Config()
     return base.replace("drivers", camera="sim", sonar="sim", motors="sim")
+
+
+def describe_markdown() -> str:
+    """Every key with its default and allowed values, as the Markdown of ``docs/config.md``."""
+    lines = [
+        "# Configuration",
+        "",
+        "The firmware reads one TOML file (`robot sim --config FILE`); every key is optional and",
+        "overrides the default below. Unknown keys and bad values are errors that name the file,",
+        "the key, the value and what is allowed. This page is generated from `robot/config.py`",
+        "(`python -c 'import robot.config as c; print(c.describe_markdown())'`); a test keeps it",
+        "in step.",
+        "",
+    ]
+    hints = typing.get_type_hints(Config)
+    for section in dataclasses.fields(Config):
+        cls = hints[section.name]
+        lines += [f"## `[{section.name}]`", "", (cls.__doc__ or "").strip().splitlines()[0], ""]
+        lines += ["| key | default | allowed |", "| --- | --- | --- |"]
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            meta = f.metadata
+            if "choices" in meta:
+                allowed = ", ".join(f"`{c}`" for c in meta["choices"])
+            elif "bounds" in meta:
+                lo, hi = meta["bounds"]
+                allowed = f"[{lo:g}, {hi:g}]" + (f" {meta['unit']}" if meta.get("unit") else "")
+            elif "item_bounds" in meta:
+                lo, hi = meta["item_bounds"]
+                allowed = f"each in [{lo:g}, {hi:g}]"
+            else:
+                allowed = "any string"
+            shown = list(default) if isinstance(default, tuple) else default
+            text = f'"{shown}"' if isinstance(shown, str) else str(shown).lower() if isinstance(shown, bool) else str(shown)
+            lines.append(f"| `{f.name}` | `{text}` | {allowed} |")
+        lines.append("")
+    return "\n".join(lines)

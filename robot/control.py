@@ -1,7 +1,7 @@
 """Control: the predefined controls U, the arbiter, path tracking, and the wheel mapping.
 
 The arbiter picks one command from candidates in fixed priority: safety stop > evasion >
-path tracking > plan (DESIGN.md section 5). Safety needs no model to work.
+path tracking > plan (docs/safety.md). Safety needs no model to work.
 """
 
 from __future__ import annotations

@@ -74,7 +74,7 @@ class DeviceSpeed:
 
 
 #: Presets. ``pi4``: a Raspberry Pi 4 core against one core of this machine, from published
-#: benchmarks (DESIGN.md section 10): numeric kernels and neural nets x10 (range 7-15),
+#: benchmarks (docs/architecture.md, "Device speed"): numeric kernels and neural nets x10 (range 7-15),
 #: interpreter-bound Python x6 (range 4-9). An estimate, not a measurement on a Pi.
 DEVICE_PRESETS: dict[str, DeviceSpeed] = {
     "1": DeviceSpeed("1", 1.0, 1.0),

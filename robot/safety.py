@@ -1,4 +1,4 @@
-"""The safety layer (DESIGN.md section 5): the highest-priority candidate, needing no model.
+"""The safety layer (docs/safety.md): the highest-priority candidate, needing no model.
 
 Motion is allowed only when every rule passes on fresh data. The rules, by name (these names
 are the stop reasons in run summaries):

@@ -52,3 +52,12 @@ def test_missing_file_is_named(tmp_path):
 def test_sim_config_selects_the_simulated_twins():
     drivers = sim_config().drivers
     assert (drivers.camera, drivers.sonar, drivers.motors) == ("sim", "sim", "sim")
+
+
+def test_docs_config_page_lists_every_key_as_the_code_has_it():
+    from pathlib import Path
+
+    from robot.config import describe_markdown
+
+    page = Path(__file__).resolve().parents[1] / "docs" / "config.md"
+    assert page.read_text() == describe_markdown() + "\n", "regenerate docs/config.md (see its header)"
