@@ -31,9 +31,13 @@ ensure_venv() {
     local want
     want="$(cat "$ROOT/pyproject.toml" | sha256sum | cut -d' ' -f1)"
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-        echo "installing the project with extras [$extras] into $VENV" >&2
-        "$VENV/bin/python" -m pip install --quiet --upgrade pip >&2
-        "$VENV/bin/python" -m pip install --quiet -e "$ROOT[$extras]" >&2
+        local log="$VENV/install-$extras.log"
+        echo "installing the project with extras [$extras] into $VENV (log: $log)" >&2
+        if ! { "$VENV/bin/python" -m pip install --upgrade pip &&
+            "$VENV/bin/python" -m pip install -e "$ROOT[$extras]"; } >"$log" 2>&1; then
+            tail -n 30 "$log" >&2
+            die "installing the project failed; the whole log is in $log"
+        fi
         echo "$want" >"$stamp"
     fi
 }
