@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.camera import check_timeout
 from drivers.errors import DriverClosed, DriverConfigError, MotorLinkLost
 from drivers.sim.engine import SimWorld
 from drivers.types import (
@@ -98,7 +99,8 @@ class SimCamera:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._handle: asyncio.TimerHandle | None = None
         self._latest: Frame | None = None
-        self._waiters: list[asyncio.Future[Frame | None]] = []
+        #: (after_seq, future) of every pending ``wait_frame``
+        self._waiters: list[tuple[int, asyncio.Future[Frame | None]]] = []
         self._closed = False
         if not world.render_enabled:
             raise DriverConfigError("world", world, "a SimWorld built with render=True (the camera renders it)")
@@ -165,27 +167,35 @@ class SimCamera:
         frame = frame_from_yuv420(t_frame, seq, yuv420_from_rgb(rgb), self.size)
         self.frames_delivered = seq
         self._latest = frame
-        waiters, self._waiters = self._waiters, []
-        for waiter in waiters:
-            if not waiter.done():
+        still_waiting = []
+        for after_seq, waiter in self._waiters:
+            if waiter.done():
+                continue
+            if seq > after_seq:
                 waiter.set_result(frame)
+            else:
+                still_waiting.append((after_seq, waiter))
+        self._waiters = still_waiting
 
     def latest(self) -> Frame | None:
         return self._latest
 
     async def wait_frame(self, after_seq: int, timeout_s: float) -> Frame | None:
-        """The newest frame if its ``seq > after_seq``, else the next one, or ``None`` after
-        ``timeout_s`` of loop time."""
+        """The newest frame once its ``seq > after_seq``, or ``None`` after ``timeout_s`` of
+        loop time; as the real cameras' (``drivers.camera``), a bad ``timeout_s`` is a
+        :class:`DriverConfigError`."""
+        timeout_s = check_timeout("timeout_s", timeout_s)
         if self._closed:
             raise DriverClosed("SimCamera is closed")
         latest = self._latest
         if latest is not None and latest.seq > after_seq:
             return latest
-        waiter: asyncio.Future[Frame | None] = asyncio.get_running_loop().create_future()
+        future: asyncio.Future[Frame | None] = asyncio.get_running_loop().create_future()
+        waiter = (after_seq, future)
         self._waiters.append(waiter)
         try:
             async with asyncio.timeout(timeout_s):
-                return await waiter
+                return await future
         except TimeoutError:
             return None
         finally:
@@ -199,7 +209,7 @@ class SimCamera:
         if handle is not None:
             handle.cancel()
         waiters, self._waiters = self._waiters, []
-        for waiter in waiters:
+        for _, waiter in waiters:
             if not waiter.done():
                 waiter.set_result(None)
 

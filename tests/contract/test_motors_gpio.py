@@ -1,102 +1,36 @@
-"""Contract tests for motor drivers, and the GPIO H-bridge driver's own behaviour on mock pins.
+"""The GPIO H-bridge motor driver's own behaviour on gpiozero mock pins.
 
-The ``check_*`` functions are what any :class:`drivers.base.Motors` must do; they run for
-every backend in the ``motors_kind`` fixture. A backend comes as a :class:`MotorsRig`: a
-way to make the driver and a way to read what the wheels are really being told, here
-decoded from the states of gpiozero ``MockPWMPin`` pins (``MockFactory(pin_class=MockPWMPin)``,
-as in gpiozero's own output-device tests).
+What every Motors backend must do is checked in ``test_motors.py`` (this driver is its
+``gpio-robot-mock`` and ``gpio-phase-enable-mock`` backends); here are the pin-level details
+of :class:`drivers.gpio_motors.GpioMotors`, on ``MockFactory(pin_class=MockPWMPin)`` pins
+as in gpiozero's own output-device tests.
 """
 
 from __future__ import annotations
 
 import math
 import types
-from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import pytest
 from gpiozero import Device, DigitalOutputDevice
 from gpiozero.exc import GPIOPinInUse
 from gpiozero.pins.mock import MockFactory, MockPWMPin
 
-from drivers.base import Motors
-from drivers.errors import DriverClosed, DriverConfigError, MotorError
+from drivers.errors import DriverConfigError, MotorError
 from drivers.gpio_motors import GpioMotors
 from drivers.types import WheelCommand
-
-#: (forward, backward, enable) per side for an L298N-style bridge
-ROBOT_LEFT = ("GPIO17", "GPIO27", "GPIO12")
-ROBOT_RIGHT = ("GPIO22", "GPIO25", "GPIO13")
-#: (phase, enable) per side for a DRV8835-style bridge
-PHASE_LEFT = ("GPIO5", "GPIO12")
-PHASE_RIGHT = ("GPIO6", "GPIO13")
+from tests.contract.test_motors import (
+    PHASE_LEFT,
+    PHASE_RIGHT,
+    ROBOT_LEFT,
+    ROBOT_RIGHT,
+    phase_enable_wheels,
+    robot_wheels,
+)
 
 
 def command(left: float, right: float, t: float = 0.0) -> WheelCommand:
     return WheelCommand(t=t, left=left, right=right)
-
-
-# -- the contract: what any Motors backend must do -------------------------------------------
-
-@dataclass
-class MotorsRig:
-    """How to make a backend, and what its wheels are actually being driven with."""
-
-    make: Callable[[], Motors]
-    #: (left, right) duty the outputs command right now, sign is direction
-    wheels: Callable[[], tuple[float, float]]
-    #: (left, right) as they were when the backend started releasing its outputs
-    wheels_at_release: Callable[[], tuple[float, float] | None]
-
-
-def check_starts_stopped(rig: MotorsRig) -> None:
-    motors = rig.make()
-    try:
-        assert isinstance(motors, Motors)
-        assert motors.link_ok
-        assert rig.wheels() == (0.0, 0.0)
-    finally:
-        motors.close()
-
-
-def check_drive_then_stop_gives_zero(rig: MotorsRig) -> None:
-    motors = rig.make()
-    try:
-        motors.drive(command(0.5, -0.75))
-        assert rig.wheels() == pytest.approx((0.5, -0.75))
-        motors.stop()
-        assert rig.wheels() == (0.0, 0.0)
-        motors.drive(command(-1.0, 1.0))
-        assert rig.wheels() == pytest.approx((-1.0, 1.0))
-        motors.drive(command(0.0, 0.0))
-        assert rig.wheels() == (0.0, 0.0)
-    finally:
-        motors.close()
-
-
-def check_close_stops_first(rig: MotorsRig) -> None:
-    motors = rig.make()
-    motors.drive(command(0.6, 0.6))
-    motors.close()
-    assert rig.wheels_at_release() == (0.0, 0.0)
-    assert not motors.link_ok
-
-
-def check_close_twice(rig: MotorsRig) -> None:
-    motors = rig.make()
-    motors.close()
-    motors.close()
-    motors.stop()  # best effort, never raises
-    with pytest.raises(DriverClosed):
-        motors.drive(command(0.1, 0.1))
-
-
-CONTRACT = (
-    check_starts_stopped,
-    check_drive_then_stop_gives_zero,
-    check_close_stops_first,
-    check_close_twice,
-)
 
 
 @pytest.fixture
@@ -109,93 +43,6 @@ def mock_factory():
         factory.reset()
         factory.close()
 
-
-@dataclass
-class PinWatch:
-    """Reads mock pins; records every pin's state when the first of them is released."""
-
-    factory: MockFactory
-    names: tuple[str, ...]
-    at_release: dict[str, float] | None = None
-    _originals: dict[str, Callable[[], None]] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        for name in self.names:
-            pin = self.factory.pin(name)
-            self._originals[name] = pin.close
-            # an instance attribute shadows MockPin.close: gpiozero's GPIODevice.close()
-            # calls pin.close() when it releases the pin
-            pin.close = lambda name=name: self._released(name)
-
-    def _released(self, name: str) -> None:
-        if self.at_release is None:
-            self.at_release = self.states()
-        self._originals[name]()
-
-    def states(self) -> dict[str, float]:
-        return {name: float(self.factory.pin(name).state) for name in self.names}
-
-
-def robot_wheels(states: dict[str, float], left=ROBOT_LEFT, right=ROBOT_RIGHT) -> tuple[float, float]:
-    """Duty an L298N-style bridge applies: (forward - backward), gated by enable if wired."""
-
-    def side(pins: tuple[str, ...]) -> float:
-        duty = states[pins[0]] - states[pins[1]]
-        return duty * states[pins[2]] if len(pins) == 3 else duty
-
-    return side(left), side(right)
-
-
-def phase_enable_wheels(states: dict[str, float]) -> tuple[float, float]:
-    """Duty a phase/enable bridge applies: enable duty, reversed while phase is high."""
-
-    def side(pins: tuple[str, str]) -> float:
-        phase, enable = states[pins[0]], states[pins[1]]
-        return -enable if phase else enable
-
-    return side(PHASE_LEFT), side(PHASE_RIGHT)
-
-
-def gpio_rig(factory: MockFactory, kind: str) -> MotorsRig:
-    if kind == "gpio-robot-mock":
-        watch = PinWatch(factory, ROBOT_LEFT + ROBOT_RIGHT)
-        decode = robot_wheels
-
-        def make() -> Motors:
-            return GpioMotors(ROBOT_LEFT, ROBOT_RIGHT, kind="robot", pin_factory=factory)
-    else:
-        watch = PinWatch(factory, PHASE_LEFT + PHASE_RIGHT)
-        decode = phase_enable_wheels
-
-        def make() -> Motors:
-            return GpioMotors(PHASE_LEFT, PHASE_RIGHT, kind="phase_enable", pin_factory=factory)
-
-    def at_release() -> tuple[float, float] | None:
-        return None if watch.at_release is None else decode(watch.at_release)
-
-    return MotorsRig(make=make, wheels=lambda: decode(watch.states()), wheels_at_release=at_release)
-
-
-# Another backend (the simulated wheels, a serial controller) adds its name here and a
-# branch in `motors_rig` that reads its wheels.
-@pytest.fixture(params=["gpio-robot-mock", "gpio-phase-enable-mock"])
-def motors_kind(request) -> str:
-    return request.param
-
-
-@pytest.fixture
-def motors_rig(motors_kind, mock_factory) -> MotorsRig:
-    if motors_kind.startswith("gpio-"):
-        return gpio_rig(mock_factory, motors_kind)
-    raise AssertionError(f"no backend for motors_kind {motors_kind!r}")
-
-
-@pytest.mark.parametrize("check", CONTRACT, ids=lambda check: check.__name__)
-def test_motors_contract(motors_rig, check):
-    check(motors_rig)
-
-
-# -- GPIO H-bridge specifics -----------------------------------------------------------------
 
 def pin_states(factory: MockFactory, names) -> dict[str, float]:
     return {name: float(factory.pin(name).state) for name in names}
@@ -235,14 +82,11 @@ def test_robot_without_enable_pins(mock_factory):
         assert set(pin_states(mock_factory, left + right).values()) == {0.0}
 
 
-def test_stop_drives_every_pin_low(mock_factory, motors_kind):
-    names, make = (
-        (ROBOT_LEFT + ROBOT_RIGHT, lambda: GpioMotors(ROBOT_LEFT, ROBOT_RIGHT, pin_factory=mock_factory))
-        if motors_kind == "gpio-robot-mock" else
-        (PHASE_LEFT + PHASE_RIGHT,
-         lambda: GpioMotors(PHASE_LEFT, PHASE_RIGHT, kind="phase_enable", pin_factory=mock_factory))
-    )
-    with make() as motors:
+@pytest.mark.parametrize("kind", ["robot", "phase_enable"])
+def test_stop_drives_every_pin_low(mock_factory, kind):
+    left, right = (ROBOT_LEFT, ROBOT_RIGHT) if kind == "robot" else (PHASE_LEFT, PHASE_RIGHT)
+    names = left + right
+    with GpioMotors(left, right, kind=kind, pin_factory=mock_factory) as motors:
         assert set(pin_states(mock_factory, names).values()) == {0.0}  # low from the start
         motors.drive(command(-0.8, 0.9))
         assert set(pin_states(mock_factory, names).values()) != {0.0}

@@ -1,130 +1,40 @@
-"""Contract tests of the serial motor driver against the fake controller on a pty pair.
+"""The serial motor driver against the fake controller on a pty pair: frames, acks, faults.
 
 Real asyncio loop, real time, real pyserial: the host driver opens the pty's slave by path
-as it would open ``/dev/serial0``. The first group are the checks every ``Motors`` backend
-must pass, written over the ``motors_kind`` fixture so other backends can be added to
-``MOTORS_KINDS``.
+as it would open ``/dev/serial0``. What every Motors backend must do is checked in
+``test_motors.py`` (this driver is its ``serial-pty`` backend); here are the protocol, the
+controller's watchdog and answers, the link's faults, URLs, construction and clocks.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import functools
 import os
 import statistics
 import tty
-from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
 
 import pytest
 import serial
 from serial.urlhandler import protocol_loop
 
 from drivers import motor_protocol as mp
-from drivers.base import Motors
-from drivers.errors import DriverClosed, DriverConfigError, MotorError, MotorLinkLost
+from drivers.errors import DriverConfigError, MotorError, MotorLinkLost
 from drivers.fake_controller import FakeMotorController
 from drivers.serial_motors import SerialMotors
 from drivers.types import WheelCommand
-
-#: every Motors backend the contract runs on
-MOTORS_KINDS = ["serial-pty"]
-#: longest any single test waits for a condition
-WAIT_S = 1.0
+from tests.contract.support import WAIT_S, eventually, run
+from tests.contract.test_motors import cmd
 
 
 def loop_test(fn):
-    """Run an ``async def`` test in a fresh asyncio loop, with a hard timeout."""
+    """Run an ``async def`` test on a fresh real-time loop (bounded, in debug mode)."""
 
     @functools.wraps(fn)
-    def run(*args, **kwargs):
-        async def bounded():
-            async with asyncio.timeout(10):
-                await fn(*args, **kwargs)
+    def run_test(*args, **kwargs):
+        run(fn(*args, **kwargs))
 
-        asyncio.run(bounded())
-
-    return run
-
-
-async def eventually(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> None:
-    """Wait on the loop until ``predicate()`` holds; fail after ``timeout_s``."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not predicate():
-        if loop.time() > deadline:
-            raise AssertionError(f"condition not met within {timeout_s} s")
-        await asyncio.sleep(0.001)
-
-
-def cmd(left: float, right: float) -> WheelCommand:
-    return WheelCommand(t=asyncio.get_running_loop().time(), left=left, right=right)
-
-
-# ----------------------------------------------------------------- the Motors contract
-
-
-@dataclass
-class MotorsRig:
-    """A backend under test and a way to see what its wheels are actually doing."""
-
-    motors: Motors
-    wheels: Callable[[], tuple[float, float]]
-
-
-@contextlib.asynccontextmanager
-async def open_rig(kind: str) -> AsyncIterator[MotorsRig]:
-    if kind == "serial-pty":
-        # a long watchdog, so that only the driver's own frames can stop the wheels here
-        with FakeMotorController(heartbeat_timeout_s=2.0) as controller:
-            controller.start()
-            with SerialMotors(controller.port) as motors:
-                yield MotorsRig(motors, lambda: controller.wheels)
-    else:
-        raise ValueError(f"`motors_kind` must be one of {sorted(MOTORS_KINDS)}; got {kind!r}")
-
-
-@pytest.fixture(params=MOTORS_KINDS)
-def motors_kind(request) -> str:
-    return request.param
-
-
-@loop_test
-async def test_contract_is_a_motors_with_a_live_link(motors_kind):
-    async with open_rig(motors_kind) as rig:
-        assert isinstance(rig.motors, Motors)
-        assert rig.motors.link_ok
-
-
-@loop_test
-async def test_contract_drive_reaches_the_wheels_then_stop_gives_zero(motors_kind):
-    async with open_rig(motors_kind) as rig:
-        rig.motors.drive(cmd(0.4, -0.6))
-        await eventually(lambda: rig.wheels() == (0.4, -0.6))
-        rig.motors.stop()
-        await eventually(lambda: rig.wheels() == (0.0, 0.0))
-        assert rig.motors.link_ok
-
-
-@loop_test
-async def test_contract_close_stops_the_wheels_first(motors_kind):
-    async with open_rig(motors_kind) as rig:
-        rig.motors.drive(cmd(0.5, 0.5))
-        await eventually(lambda: rig.wheels() == (0.5, 0.5))
-        rig.motors.close()
-        await eventually(lambda: rig.wheels() == (0.0, 0.0))
-        assert not rig.motors.link_ok
-
-
-@loop_test
-async def test_contract_close_twice_then_use_fails_cleanly(motors_kind):
-    async with open_rig(motors_kind) as rig:
-        rig.motors.close()
-        rig.motors.close()
-        rig.motors.stop()  # best effort, never raises
-        with pytest.raises(DriverClosed):
-            rig.motors.drive(cmd(0.1, 0.1))
+    return run_test
 
 
 # ----------------------------------------------------------------- frames and acks
@@ -296,25 +206,21 @@ async def test_controller_answers_bad_frames_with_error_codes():
 
 
 @loop_test
-async def test_disconnect_makes_drive_raise_link_lost():
+async def test_disconnect_names_the_port_and_the_controller_stops_by_itself():
+    # MotorLinkLost on a disconnect is in the Motors contract (test_motors.py); here: what
+    # the error says, and the controller side, cut off, stops the wheels on its own
     with FakeMotorController(heartbeat_timeout_s=0.1) as ctl:
         ctl.start()
         motors = SerialMotors(ctl.port)
         motors.drive(cmd(0.5, 0.5))
         await eventually(lambda: ctl.wheels == (0.5, 0.5))
         ctl.disconnect()
-        with pytest.raises(ConnectionError) as info:
+        with pytest.raises(MotorLinkLost) as info:
             motors.drive(cmd(0.5, 0.5))
-        assert isinstance(info.value, MotorLinkLost)
         assert info.value.port == ctl.port
         assert ctl.port in str(info.value)
-        assert not motors.link_ok
-        with pytest.raises(MotorLinkLost):
-            motors.drive(cmd(0.5, 0.5))
-        motors.stop()  # best effort on a dead port: no driver error
+        assert "port failed" in motors.lost_reason
         motors.close()
-        motors.close()
-        # the controller side, cut off, stops the wheels on its own
         await eventually(lambda: ctl.wheels == (0.0, 0.0), timeout_s=0.5)
         assert ctl.watchdog_trips == 1
 

@@ -1,34 +1,24 @@
-"""Contract tests for range sensors, and the HC-SR04 driver's own behaviour on gpiozero mock pins.
+"""The HC-SR04 driver's own behaviour on gpiozero mock pins, and its pure functions.
 
-The ``check_*`` coroutines are what any :class:`drivers.base.RangeSensor` must do; they run
-for every backend in the ``sensor_kind`` fixture and, with ``ROBOT_HW_TESTS=1`` on the
-robot, against the real sensor (gpiozero's ``test_real_pins.py`` pattern). The rest use
-gpiozero's ``MockFactory`` and ``MockTriggerPin`` (as in gpiozero's own
-``tests/test_inputs.py``), injected as the pin factory rather than set globally.
-
-These run on a real asyncio loop in real time. ``MockTriggerPin`` times its echo with
-``time.sleep`` on a thread of its own, which never returns early but overshoots by about
-0.1 ms here (0.02 m of range) and by several ms when the machine is busy. So the range
-is checked exactly against the pulse the mock pin really produced (its state history),
-and only loosely (tight on the short side, loose on the long side) against the 2 ms aim.
+What every range sensor must do is checked in ``test_sonar.py`` (this driver on a
+``MockTriggerPin`` is its ``hcsr04-mock`` backend). These use gpiozero's ``MockFactory``
+and ``MockTriggerPin`` (as in gpiozero's own ``tests/test_inputs.py``), injected as the pin
+factory rather than set globally, on a real asyncio loop in real time and debug mode. The
+mock times its echo with ``time.sleep`` on a thread of its own, so a range is checked
+exactly against the pulse the mock pin really produced (its state history).
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-import os
 import warnings
-from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
-from typing import Any
 
 import pytest
 from gpiozero import Device, GPIODevice, InputDevice
 from gpiozero.exc import GPIOPinInUse
-from gpiozero.pins.mock import MockFactory, MockTriggerPin
+from gpiozero.pins.mock import MockFactory
 
-from drivers.base import RangeSensor
 from drivers.errors import DriverClosed, DriverConfigError, MissedEcho, SonarError
 from drivers.sonar import (
     HCSR04,
@@ -38,104 +28,8 @@ from drivers.sonar import (
     round_trip_s,
 )
 from drivers.types import SONAR_MIN_PERIOD_S, Range, RangeState
-
-TRIGGER = "GPIO23"
-ECHO = "GPIO24"
-#: a 2 ms echo pulse is a reflector at 0.343 m
-ECHO_TIME_S = 0.002
-ECHO_RANGE_M = 0.343
-#: the mock's sleep never returns early: only float rounding below the true width
-SHORT_SIDE_M = 0.001
-#: the least-late of five pings stays within this of the truth even on a busy machine
-LONG_SIDE_M = 0.10
-
-
-def run(coro: Coroutine[Any, Any, Any]) -> Any:
-    """Run on a fresh loop in asyncio's debug mode, which refuses loop calls made from any
-    thread but the loop's own (the pin factory's edge thread must hand over, not call)."""
-    return asyncio.run(coro, debug=True)
-
-
-# -- the contract: what any range sensor must do --------------------------------------------
-
-MakeSensor = Callable[[], RangeSensor]
-
-
-async def check_returns_range(make: MakeSensor) -> None:
-    sensor = make()
-    try:
-        assert isinstance(sensor, RangeSensor)
-        assert sensor.min_period_s >= SONAR_MIN_PERIOD_S
-        reading = await sensor.measure()
-        assert isinstance(reading, Range)
-        assert isinstance(reading.state, RangeState)
-        assert reading.state is not RangeState.STALE  # only consumers give STALE
-    finally:
-        sensor.close()
-
-
-async def check_t_is_loop_time_of_ping(make: MakeSensor) -> None:
-    sensor = make()
-    try:
-        loop = asyncio.get_running_loop()
-        for _ in range(2):
-            before = loop.time()
-            reading = await sensor.measure()
-            after = loop.time()
-            assert before <= reading.t <= after
-    finally:
-        sensor.close()
-
-
-async def check_min_period(make: MakeSensor) -> None:
-    sensor = make()
-    try:
-        readings = [await sensor.measure() for _ in range(3)]
-        gaps = [b.t - a.t for a, b in zip(readings, readings[1:], strict=False)]
-        assert all(gap >= sensor.min_period_s for gap in gaps), gaps
-    finally:
-        sensor.close()
-
-
-async def check_valid_only_with_distance(make: MakeSensor) -> None:
-    sensor = make()
-    try:
-        for _ in range(3):
-            reading = await sensor.measure()
-            if reading.state is RangeState.VALID:
-                assert reading.range_m is not None and math.isfinite(reading.range_m)
-                assert reading.range_m > 0.0
-                assert reading.sigma_m > 0.0
-            else:
-                assert reading.range_m is None
-    finally:
-        sensor.close()
-
-
-async def check_close_twice(make: MakeSensor) -> None:
-    sensor = make()
-    await sensor.measure()
-    sensor.close()
-    sensor.close()
-    with pytest.raises(DriverClosed):
-        await sensor.measure()
-
-
-CONTRACT = (
-    check_returns_range,
-    check_t_is_loop_time_of_ping,
-    check_min_period,
-    check_valid_only_with_distance,
-    check_close_twice,
-)
-
-
-@dataclass
-class SensorBackend:
-    """How to make a sensor of one kind and how to run a coroutine on its loop."""
-
-    make: MakeSensor
-    run: Callable[[Coroutine[Any, Any, None]], None]
+from tests.contract.support import run
+from tests.contract.test_sonar import ECHO, ECHO_RANGE_M, ECHO_TIME_S, TRIGGER, mock_hcsr04
 
 
 @pytest.fixture
@@ -149,59 +43,6 @@ def mock_factory():
         factory.close()
 
 
-def mock_hcsr04(factory: MockFactory, echo_time_s: float = ECHO_TIME_S, **kwargs) -> HCSR04:
-    """An HC-SR04 on a ``MockTriggerPin`` that answers every ping with an ``echo_time_s`` pulse."""
-    echo_pin = factory.pin(ECHO)
-    factory.pin(TRIGGER, pin_class=MockTriggerPin, echo_pin=echo_pin, echo_time=echo_time_s)
-    # the longest timeout allowed: the mock's echo thread may be scheduled late on a busy
-    # machine, and a late pulse must not turn into NO_ECHO where these tests expect VALID
-    kwargs.setdefault("echo_timeout_s", 0.1)
-    return HCSR04(TRIGGER, ECHO, pin_factory=factory, **kwargs)
-
-
-# A simulated twin adds its name here ("sim-sonar") and a branch in `sensor_backend`
-# that builds it on the simulation's world and runs the checks on its virtual-time loop.
-@pytest.fixture(params=["hcsr04-mock"])
-def sensor_kind(request) -> str:
-    return request.param
-
-
-@pytest.fixture
-def sensor_backend(sensor_kind, mock_factory) -> SensorBackend:
-    if sensor_kind == "hcsr04-mock":
-        return SensorBackend(make=lambda: mock_hcsr04(mock_factory), run=run)
-    raise AssertionError(f"no backend for sensor_kind {sensor_kind!r}")
-
-
-@pytest.mark.parametrize("check", CONTRACT, ids=lambda check: check.__name__)
-def test_range_sensor_contract(sensor_backend, check):
-    sensor_backend.run(check(sensor_backend.make))
-
-
-@pytest.mark.skipif(
-    os.environ.get("ROBOT_HW_TESTS") != "1",
-    reason="needs an HC-SR04 on the robot's GPIOs: set ROBOT_HW_TESTS=1 (pins from "
-    "ROBOT_SONAR_TRIGGER / ROBOT_SONAR_ECHO, default GPIO23 / GPIO24)",
-)
-def test_real_hcsr04_contract():
-    """The same contract on the real sensor with gpiozero's default pin factory (lgpio)."""
-    trigger = os.environ.get("ROBOT_SONAR_TRIGGER", TRIGGER)
-    echo = os.environ.get("ROBOT_SONAR_ECHO", ECHO)
-
-    async def ten_pings() -> list[Range]:
-        with HCSR04(trigger, echo) as sensor:
-            return [await sensor.measure() for _ in range(10)]
-
-    with warnings.catch_warnings():
-        # whatever the sensor faces decides VALID or NO_ECHO; the warnings are not the point
-        warnings.simplefilter("ignore", MissedEcho)
-        for check in CONTRACT:
-            run(check(lambda: HCSR04(trigger, echo)))
-        readings = run(ten_pings())
-    # a wired, powered sensor always starts an echo pulse, whatever it faces
-    assert all(r.state is not RangeState.FAILED for r in readings), readings
-
-
 # -- the HC-SR04 driver on mock pins ---------------------------------------------------------
 
 def echo_pulse_widths_s(echo_pin) -> list[float]:
@@ -213,7 +54,7 @@ def echo_pulse_widths_s(echo_pin) -> list[float]:
     ]
 
 
-def test_echo_of_2ms_reads_0343m(mock_factory):
+def test_echo_of_2ms_reads_the_pulse_the_pin_produced(mock_factory):
     async def pings() -> list[Range]:
         with mock_hcsr04(mock_factory) as sensor:
             return [await sensor.measure() for _ in range(5)]
@@ -221,14 +62,10 @@ def test_echo_of_2ms_reads_0343m(mock_factory):
     readings = run(pings())
     assert [r.state for r in readings] == [RangeState.VALID] * 5
     ranges = [r.range_m for r in readings]
-    # exact: each reading is the pulse the mock echo pin really produced
+    # exact: each reading is the pulse the mock echo pin really produced (how near that is
+    # to the 2 ms aim, 0.343 m, is in the contract's reflector check)
     widths_s = echo_pulse_widths_s(mock_factory.pin(ECHO))
     assert ranges == pytest.approx([echo_range_m(w) for w in widths_s], abs=1e-9)
-    # approximate: the mock aims at 2 ms and never returns early, but its thread
-    # overshoots; the least-late of five pings is within a few cm unless the machine is
-    # saturated (both cores busy: single pings seen 2 m long, the least of five 0.06 m)
-    assert min(ranges) >= ECHO_RANGE_M - SHORT_SIDE_M, ranges
-    assert min(ranges) <= ECHO_RANGE_M + LONG_SIDE_M, ranges
     for r in readings:
         assert r.sigma_m == pytest.approx(range_sigma_m(r.range_m))
 
@@ -297,15 +134,6 @@ def test_pulse_longer_than_max_range_is_no_echo(mock_factory):
         assert reading.state is RangeState.NO_ECHO
         assert reading.range_m is None
         assert sensor.no_echo == 1
-
-
-def test_pulse_beyond_4m_is_no_echo(mock_factory):
-    async def ping(sensor: HCSR04) -> Range:
-        return await sensor.measure()
-
-    # 30 ms is 5.1 m: past the HC-SR04's 4 m, and the pulse ends within the timeout
-    with mock_hcsr04(mock_factory, echo_time_s=0.030) as sensor, pytest.warns(MissedEcho):
-        assert run(ping(sensor)).state is RangeState.NO_ECHO
 
 
 def test_pulse_shorter_than_min_range_is_failed(mock_factory):
