@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import selectors
 import time
 from collections.abc import Coroutine, Iterator
 from typing import Any, TypeVar
@@ -28,6 +27,7 @@ from drivers.sim.fakes import (
 )
 from drivers.sim.world import WorldSpec, parse_world
 from drivers.types import SPEED_OF_SOUND_M_S, RangeState, WheelCommand
+from robot.clock import new_virtual_loop
 
 T = TypeVar("T")
 BODY = RobotBody()
@@ -420,29 +420,6 @@ def test_motors_reject_bad_commands(world_factory: Any) -> None:
 # all three on one loop, on real time and on a virtual clock
 
 
-class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
-    """Turns the loop's idle waits into jumps of a virtual clock."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.now = 0.0
-
-    def select(self, timeout: float | None = None) -> list[Any]:
-        events = super().select(0)
-        if not events and timeout:
-            self.now += timeout
-        return events
-
-
-class _VirtualLoop(asyncio.SelectorEventLoop):
-    def __init__(self) -> None:
-        self._virtual = _VirtualSelector()
-        super().__init__(self._virtual)
-
-    def time(self) -> float:
-        return self._virtual.now
-
-
 async def _drive_and_sense(camera: SimCamera, sonar: SimSonar, motors: SimMotors, seconds: float) -> list[Any]:
     """A miniature control loop: 20 Hz motor commands, sonar as fast as allowed, frames."""
     loop = asyncio.get_running_loop()
@@ -484,7 +461,7 @@ def test_the_fakes_run_on_a_virtual_clock() -> None:
     world = SimWorld(room(start_x=1.0), BODY, wheel_noise=0.0)  # default: loop time is sim time
     faults = SimFaults()
     camera, sonar, motors = SimCamera(world, faults), SimSonar(world, faults, dropout=0.0), SimMotors(world, faults)
-    loop = _VirtualLoop()
+    loop = new_virtual_loop()
     wall0 = time.perf_counter()
     try:
         readings = loop.run_until_complete(_drive_and_sense(camera, sonar, motors, 5.0))
