@@ -603,15 +603,28 @@ class SimWorld:
             self._min_clearance_m = min(self._min_clearance_m, self._clearance())
 
     def _must_yield(self, mocap_id: int, obstacle: Obstacle, x: float, y: float) -> bool:
-        """True if moving the walker to (x, y) would bring it nearer than ``yield_m`` to the robot."""
+        """True if moving the walker to (x, y) would bring its edge nearer to the robot's
+        footprint than ``yield_m`` *and* nearer than it is now (walking past the robot's front
+        at a constant distance is not yielding: the robot has to wait for it)."""
+        d = self._data
+        new_gap = self._gap_to_robot(x, y) - obstacle.plan_radius_m
+        if new_gap >= obstacle.yield_m:
+            return False
+        now_gap = self._gap_to_robot(float(d.mocap_pos[mocap_id, 0]), float(d.mocap_pos[mocap_id, 1]))
+        return new_gap < now_gap - obstacle.plan_radius_m - 1e-9
+
+    def _gap_to_robot(self, x: float, y: float) -> float:
+        """Distance from (x, y) to the robot's footprint (its chassis rectangle, wheels included)."""
         d = self._data
         rx, ry = float(d.qpos[0]), float(d.qpos[1])
-        reach = obstacle.plan_radius_m + self.body.radius_m + obstacle.yield_m
-        new_gap = math.hypot(x - rx, y - ry)
-        if new_gap >= reach:
-            return False
-        now_gap = math.hypot(float(d.mocap_pos[mocap_id, 0]) - rx, float(d.mocap_pos[mocap_id, 1]) - ry)
-        return new_gap < now_gap
+        w, _qx, _qy, z = (float(v) for v in d.qpos[3:7])
+        yaw = 2.0 * math.atan2(z, w)
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = x - rx, y - ry
+        along, across = c * dx + s * dy, -s * dx + c * dy
+        half_l = self.body.chassis_length_m / 2
+        half_w = self.body.chassis_width_m / 2 + 0.02
+        return math.hypot(max(abs(along) - half_l, 0.0), max(abs(across) - half_w, 0.0))
 
     def _record_contacts(self, t: float, x: float, y: float) -> None:
         contact = self._data.contact
