@@ -16,10 +16,11 @@ from matplotlib import patches
 def _draw_map(ax: Any, spec: Any) -> None:
     for room in spec.rooms:
         x0, y0, x1, y1 = room.footprint
-        ax.add_patch(patches.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, ec="0.3"))
+        ax.add_patch(patches.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=True, lw=0, fc="0.96"))
         ax.text((x0 + x1) / 2, y1 - 0.15, room.name, ha="center", va="top", fontsize=8, color="0.3")
-    for door in spec.doors:
-        ax.plot(*door.at, marker="s", ms=5, color="tab:olive", ls="none")
+    for wall in spec.walls:
+        cx, cy, hx, hy = wall.rect
+        ax.add_patch(patches.Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="0.25", lw=0))
     xs = [p[0] for p in spec.path.points]
     ys = [p[1] for p in spec.path.points]
     ax.plot(xs, ys, color="tab:blue", lw=4, alpha=0.3, label="tape")
