@@ -200,7 +200,7 @@ class Firmware:
     def stop_motors(self) -> None:
         """Command zero on the motors; safe to call at any time, from any exit path."""
         self.runtime.io_call(self.motors.stop)
-        now = self.runtime.now() if self.runtime._loop is not None else 0.0
+        now = self.runtime.now() if self.runtime.started else 0.0
         self.board.wheels = WheelCommand(now, 0.0, 0.0)
 
     # -- running ------------------------------------------------------------------------------

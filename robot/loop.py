@@ -310,6 +310,11 @@ class Runtime:
     def virtual(self) -> bool:
         return self._clock is not None
 
+    @property
+    def started(self) -> bool:
+        """True between :meth:`open` and :meth:`close`."""
+        return self._loop is not None and self.pool is not None
+
     def now(self) -> float:
         assert self._loop is not None, "Runtime.open() must be called inside the running loop"
         return self._loop.time()
