@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import logging
 import math
 import signal
 import sys
@@ -206,6 +207,8 @@ def run_sim(
     cfg = sim_config(load_config(options.config))
     body = body_from_config(cfg)
     loop = new_virtual_loop(realtime=options.realtime)
+    # development runs (--debug) use asyncio's debug mode: it logs any step over 100 ms
+    loop.set_debug(logging.getLogger().isEnabledFor(logging.DEBUG))
     recorder = MemoryRecorder()
     truth: list[tuple[float, float, float, float, float, float]] = []
     clearance: list[tuple[float, float]] = []

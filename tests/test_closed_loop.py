@@ -226,7 +226,8 @@ def test_runs_reproduce_from_their_seed(room, tmp_path):
     assert (tmp_path / "a" / "motors.csv").read_text() == (tmp_path / "b" / "motors.csv").read_text()
 
 
-def test_sigterm_to_a_running_robot_sim_leaves_the_motors_at_zero(room, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_sigterm_to_a_running_robot_sim_leaves_the_motors_at_zero(room, tmp_path, sig):
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
@@ -246,15 +247,15 @@ def test_sigterm_to_a_running_robot_sim_leaves_the_motors_at_zero(room, tmp_path
         else:
             raise AssertionError(f"robot sim did not start driving: {seen[-2000:]}")
         time.sleep(0.5)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 128 + signal.SIGTERM, stderr[-2000:]
+    assert proc.returncode == 128 + sig, stderr[-2000:]
     rows = (out / "motors.csv").read_text().splitlines()[1:]
     moving = [r for r in rows if r.split(",")[1:] != ["0.000000", "0.000000"]]
     assert moving, "the robot never drove"
     assert rows[-1].split(",")[1:] == ["0.000000", "0.000000"]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["stop_reason"] == "SIGTERM"
+    assert summary["stop_reason"] == sig.name
