@@ -25,7 +25,10 @@ from robot.config import Config
 from robot.control import Arbiter, PathTracker, wheel_duties
 from robot.geometry import GroundPlane, PinholeCamera
 from robot.loop import ControlLoop, PeriodicTask, Runtime, Tick
-from robot.perception.path import ColourPathFollower
+from robot.perception.motion import Odometry
+from robot.perception.obstacles import ObstacleDetector
+from robot.perception.path import ColourPathFollower, frame_is_dark
+from robot.perception.ranging import fuse_range
 from robot.record import NullRecorder, Recorder
 from robot.safety import Safety, TaskHealth
 from robot.state import Board, Command, SafetyVerdict
@@ -33,7 +36,7 @@ from robot.state import Board, Command, SafetyVerdict
 log = logging.getLogger(__name__)
 
 #: tasks whose output the selector depends on: their death or stall stops the robot
-FEEDS_SELECTOR = ("camera", "sonar", "path")
+FEEDS_SELECTOR = ("camera", "sonar", "path", "detect")
 
 
 def ground_plane(cfg: Config) -> GroundPlane:
@@ -62,12 +65,18 @@ class Firmware:
         self.recorder = recorder or NullRecorder()
         self.watchdog_hook = watchdog_hook
         self.board = Board()
-        self.safety = Safety(cfg.safety, cfg.loop, cfg.control)
+        self.safety = Safety(cfg.safety, cfg.loop, cfg.control, confirm_frames=cfg.detect.confirm_frames)
         self.tracker = PathTracker(cfg.control)
         self.arbiter = Arbiter(cfg.control)
         self.follower = ColourPathFollower(
             cfg.path, ground_plane(cfg), lookahead_m=cfg.control.lookahead_m, black_luma=cfg.safety.black_frame_luma
         )
+        ground = ground_plane(cfg)
+        self.detector = ObstacleDetector(
+            cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
+        )
+        self.odometry = Odometry(lag_s=cfg.robot.motor_lag_s)
+        self._last_detect: tuple[int, float] | None = None
         self.motor_link_ok = True
         self.motors_enabled = True
         self.stop_events: list[tuple[float, str]] = []
@@ -83,6 +92,7 @@ class Firmware:
             PeriodicTask("camera", 1.0 / lp.camera_hz, self._camera_step, phase_s=0.002),
             PeriodicTask("sonar", sonar_period, self._sonar_step, phase_s=0.0),
             PeriodicTask("path", 1.0 / lp.path_hz, self._path_step, phase_s=0.004),
+            PeriodicTask("detect", 1.0 / lp.detect_hz, self._detect_step, phase_s=0.003),
             PeriodicTask("control", 1.0 / lp.control_hz, self._control_step, phase_s=0.008, critical=True),
             PeriodicTask("watchdog", 1.0 / lp.watchdog_hz, self._watchdog_step, phase_s=0.011, critical=True),
         ]
@@ -116,6 +126,7 @@ class Firmware:
             board.last_valid_odometry_m = board.odometry_m
         tick.input_age("range", now - reading.t)
         self.recorder.write("range", reading.t, reading)
+        self._fuse()
         # the fast path: an obstacle stops the motors now, not at the next control tick
         reasons = self.safety.range_reasons(now, board)
         if reasons and self.board.wheels is not None and not self.board.wheels.is_stop:
@@ -131,6 +142,55 @@ class Firmware:
         self.board.path = estimate
         tick.input_age("frame", now - frame.t)
         self.recorder.write("path", estimate.t, estimate)
+
+    async def _detect_step(self, tick: Tick) -> None:
+        frame = self.board.frame
+        if frame is None or (self._last_detect is not None and frame.seq == self._last_detect[0]):
+            return
+        previous = self._last_detect
+        self._last_detect = (frame.seq, frame.t)
+        if frame_is_dark(frame, self.cfg.safety.black_frame_luma):
+            # no picture: nothing to compare, and the next picture starts a fresh reference
+            # (the frame_invalid rule stops the robot meanwhile)
+            self.detector.reset()
+            self.board.obstacles = None
+            return
+        motion = None
+        if previous is not None and self.odometry.moving_since(
+            frame.t - 0.5, speed_m_s=self.cfg.detect.still_speed_m_s
+        ):
+            motion = self.odometry.motion_between(previous[1], frame.t)
+            if motion is None:
+                self.detector.reset()
+                return
+        obstacles = await self.runtime.compute("detect", self._detect_frame, frame, motion)
+        now = self.runtime.now()
+        self.board.obstacles = obstacles
+        tick.input_age("frame", now - frame.t)
+        self.recorder.write("obstacles", obstacles.t, obstacles)
+        self._fuse()
+        reasons = self.safety.range_reasons(now, self.board)
+        if reasons and self.board.wheels is not None and not self.board.wheels.is_stop:
+            self._emergency_stop(now, reasons[0])
+
+    def _detect_frame(self, frame, motion):  # type: ignore[no-untyped-def]
+        import numpy as np
+
+        return self.detector.process(frame.t, frame.gray.astype(np.float32), motion)
+
+    def _fuse(self) -> None:
+        """Eq 14: the sonar reading with the camera's nearest obstacle ahead."""
+        reading = self.board.range
+        if reading is None:
+            return
+        obstacles = self.board.obstacles
+        camera_m = camera_t = None
+        sigma = 0.0
+        if obstacles is not None and obstacles.ahead_m is not None:
+            camera_m, camera_t, sigma = obstacles.ahead_m, obstacles.t, obstacles.ahead_sigma_m
+        self.board.fused = fuse_range(
+            reading, camera_m, sigma, camera_t, max_camera_age_s=self.safety.frame_stale_s
+        )
 
     async def _control_step(self, tick: Tick) -> None:
         now = self.runtime.now()
@@ -176,6 +236,7 @@ class Firmware:
     def _apply(self, command: Command) -> None:
         board = self.board
         board.command = command
+        self.odometry.advance(command.t, command.linear_m_s, command.angular_rad_s)
         self._note_stop(command.t, command)
         left, right = wheel_duties(command.linear_m_s, command.angular_rad_s, self.cfg.robot)
         wheels = WheelCommand(command.t, left, right)

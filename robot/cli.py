@@ -58,6 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-progress", action="store_true", help="no progress line")
     sim.add_argument("--json", action="store_true", help="print summary.json to stdout")
 
+    ev = sub.add_parser("eval", help="measure a perception stage on a dataset or simulated drives")
+    ev.add_argument("stage", choices=("detection",), help="what to evaluate")
+    where = ev.add_mutually_exclusive_group(required=True)
+    where.add_argument("--dataset", type=Path, help="a folder in CDnet layout (input/, groundtruth/, ROI.bmp, temporalROI.txt)")
+    where.add_argument("--world", help="simulated drives on this world (bundled name or TOML path)")
+    ev.add_argument("--method", action="append", default=None, help="only these methods (repeatable)")
+    ev.add_argument("--duration", type=_positive_float("--duration"), default=40.0, help="sim seconds per drive (--world)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the simulated drive (--world)")
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+
     bench = sub.add_parser("bench", help="measure costs on this machine")
     bench_sub = bench.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
     tasks = bench_sub.add_parser("tasks", help="per-task step costs for the simulation's cost model")
@@ -130,6 +140,26 @@ def format_table(summary: dict) -> str:  # type: ignore[type-arg]
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.dataset is not None:
+        from robot.eval.cdnet import METHODS, evaluate_cdnet
+
+        result = evaluate_cdnet(args.dataset, methods=tuple(args.method) if args.method else METHODS)
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            print(f"{result['dataset']}: {result['frames']} frames, scored {result['scored_frames']}")
+            print(f"  {'method':<16} {'precision':>9} {'recall':>7} {'F':>7} {'ms/frame':>9}")
+            for name, row in result["methods"].items():
+                print(f"  {name:<16} {row['precision']:>9.4f} {row['recall']:>7.4f} {row['f']:>7.4f} {row['ms_per_frame']:>9.3f}")
+        return 0
+    from robot.eval.sim_detection import evaluate_world, format_world_result
+
+    result = evaluate_world(args.world, duration_s=args.duration, seed=args.seed)
+    print(json.dumps(result, indent=2) if args.json else format_world_result(result))
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from robot.bench import bench_tasks
 
@@ -157,6 +187,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_sim(args)
         if args.command == "bench":
             return _cmd_bench(args)
+        if args.command == "eval":
+            return _cmd_eval(args)
         raise UsageError(f"unknown command {args.command!r}")
     except UsageError as exc:
         if debug:

@@ -36,6 +36,7 @@ class LoopConfig:
     camera_hz: float = field(default=30.0, metadata=_num(1, 120, unit="Hz"))
     sonar_hz: float = field(default=16.0, metadata=_num(1, 16.67, unit="Hz"))
     path_hz: float = field(default=15.0, metadata=_num(1, 60, unit="Hz"))
+    detect_hz: float = field(default=30.0, metadata=_num(1, 120, unit="Hz"))
     control_hz: float = field(default=20.0, metadata=_num(5, 100, unit="Hz"))
     watchdog_hz: float = field(default=2.0, metadata=_num(0.5, 20, unit="Hz"))
     workers: int = field(default=2, metadata=_num(1, 8))
@@ -60,6 +61,8 @@ class SafetyConfig:
     #: a frame whose mean luma is below this is treated as no picture (covered or dead sensor;
     #: video-range YUV puts black at 16, a dim room at 40-60)
     black_frame_luma: float = field(default=24.0, metadata=_num(0, 128))
+    #: a stop for an obstacle the camera saw holds this long after it last saw it
+    camera_hold_s: float = field(default=1.0, metadata=_num(0.0, 10.0, unit="s"))
     #: the control task stops the robot if a task that feeds it has not finished a step for
     #: this many of its periods
     task_stall_periods: float = field(default=4.0, metadata=_num(1.5, 20))
@@ -97,6 +100,47 @@ class PathConfig:
 
 
 @dataclass(frozen=True)
+class DetectConfig:
+    """Obstacle detection (paper 000, eqs 1-20; docs/detection.md)."""
+
+    #: reading of the paper's formulas: "robust" (units agree) or "literal" (as printed)
+    mode: str = field(default="robust", metadata=_choice("robust", "literal"))
+    #: N of eq 1: frames averaged into the background model of a robot standing still
+    background_frames: int = field(default=30, metadata=_num(2, 1000))
+    #: background update rate where nothing changed, and where something did
+    alpha: float = field(default=0.02, metadata=_num(0.0, 1.0))
+    alpha_masked: float = field(default=0.001, metadata=_num(0.0, 1.0))
+    #: a block that differs from the background but stays still this many frames joins it
+    #: (a stopped object, or the ghost of one that left); 0 never absorbs
+    absorb_frames: int = field(default=30, metadata=_num(0, 100000))
+    #: "still": the block's mean frame-to-frame difference is below this (grey levels)
+    still_threshold: float = field(default=3.0, metadata=_num(0.0, 255.0))
+    #: the background's block features are refreshed 1/this of the rows per frame
+    refresh_fraction: int = field(default=8, metadata=_num(1, 64))
+    #: scale of the noise threshold lambda1
+    k_noise: float = field(default=1.0, metadata=_num(0.0, 20.0))
+    #: re-estimate the sensor noise every this many frames
+    noise_every: int = field(default=8, metadata=_num(1, 1000))
+    #: pixel refinement: |frame - reference| above this (grey levels) inside changed blocks
+    pixel_threshold: float = field(default=25.0, metadata=_num(1.0, 255.0))
+    #: a group of fewer changed blocks is noise, not an obstacle
+    min_blocks: int = field(default=2, metadata=_num(1, 1200))
+    #: an obstacle's mask spans at least this many rows and holds this many pixels
+    min_height_px: int = field(default=8, metadata=_num(1, 480))
+    min_pixels: int = field(default=64, metadata=_num(1, 100000))
+    #: obstacles farther than this (from the sonar's face) are not reported ahead
+    max_range_m: float = field(default=3.0, metadata=_num(0.2, 20.0, unit="m"))
+    #: margin added to the robot's half width for the corridor it sweeps
+    corridor_margin_m: float = field(default=0.05, metadata=_num(0.0, 1.0, unit="m"))
+    #: an obstacle ahead counts for safety once seen in this many consecutive frames
+    confirm_frames: int = field(default=3, metadata=_num(1, 30))
+    #: while a new reference warms up, the last obstacle ahead is held this long
+    hold_s: float = field(default=1.5, metadata=_num(0.0, 10.0, unit="s"))
+    #: below this commanded speed (and turn rate x wheel base) the robot counts as still
+    still_speed_m_s: float = field(default=0.005, metadata=_num(0.0, 0.5, unit="m/s"))
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     """Geometry and motor calibration of the robot (``robot calibrate`` writes these)."""
 
@@ -110,8 +154,12 @@ class RobotConfig:
     camera_width_px: int = field(default=320, metadata=_num(64, 4096))
     camera_height_px: int = field(default=240, metadata=_num(48, 4096))
     sonar_x_m: float = field(default=0.09, metadata=_num(-0.5, 0.5, unit="m"))
+    #: half the width of the robot (its widest part), for the corridor it sweeps
+    half_width_m: float = field(default=0.09, metadata=_num(0.02, 1.0, unit="m"))
     #: duty below which the wheels do not turn (compensated by the wheel mapping)
     motor_dead_band: float = field(default=0.10, metadata=_num(0.0, 0.5))
+    #: time constant of the wheels' response to a new command (for dead reckoning)
+    motor_lag_s: float = field(default=0.08, metadata=_num(0.0, 1.0, unit="s"))
     #: per-side gain trims (1 = no trim)
     trim_left: float = field(default=1.0, metadata=_num(0.5, 1.5))
     trim_right: float = field(default=1.0, metadata=_num(0.5, 1.5))
@@ -140,6 +188,7 @@ class Config:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     path: PathConfig = field(default_factory=PathConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     drivers: DriversConfig = field(default_factory=DriversConfig)
 

@@ -23,6 +23,7 @@ so an obstacle stops the motors without waiting for the next control tick.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -40,8 +41,11 @@ class TaskHealth:
 
 
 class Safety:
-    def __init__(self, cfg: SafetyConfig, loop: LoopConfig, control: ControlConfig) -> None:
+    def __init__(self, cfg: SafetyConfig, loop: LoopConfig, control: ControlConfig, *, confirm_frames: int = 3) -> None:
         self.cfg = cfg
+        self.confirm_frames = confirm_frames
+        #: a stop the camera started holds until this time (re-armed while it still sees it)
+        self._camera_stop_until = -math.inf
         self.control = control
         self.range_stale_s = cfg.range_stale_periods / loop.sonar_hz
         self.frame_stale_s = cfg.frame_stale_periods / loop.camera_hz
@@ -64,21 +68,45 @@ class Safety:
         if reading.state is RangeState.FAILED:
             return ["sonar_failed"]
         threshold = self.cfg.stop_distance_m + (self.cfg.resume_margin_m if self._obstacle_latched else 0.0)
+        camera = self.camera_ahead_m(now, board)
         if reading.state is RangeState.VALID:
-            assert reading.range_m is not None
-            blocked = reading.range_m < threshold
+            fused = board.fused
+            distance = fused.range_m if fused is not None and fused.t == reading.t and fused.range_m is not None else reading.range_m
+            assert distance is not None
+            blocked = distance < threshold
         else:
             free = self.free_space_m(now, board)
             if free is None:
-                self._obstacle_latched = False
-                return ["no_echo"]
+                # the camera can add a stop, never lift one: no echo stays "not clear"
+                self._obstacle_latched = self._camera_blocks(now, camera, threshold)
+                return ["obstacle" if self._obstacle_latched else "no_echo"]
             blocked = free < threshold
+        blocked = self._camera_blocks(now, camera, threshold) or blocked
         self._obstacle_latched = blocked
         return ["obstacle"] if blocked else []
+
+    def _camera_blocks(self, now: float, camera: float | None, threshold: float) -> bool:
+        """The camera sees an obstacle within ``threshold``, or did less than ``camera_hold_s``
+        ago: a camera stop is not lifted by one frame that misses the obstacle."""
+        if camera is not None and camera < threshold:
+            self._camera_stop_until = now + self.cfg.camera_hold_s
+        return now < self._camera_stop_until
+
+    def camera_ahead_m(self, now: float, board: Board) -> float | None:
+        """The camera's nearest obstacle ahead (from the sonar's face), if fresh."""
+        obstacles = board.obstacles
+        if obstacles is None or obstacles.ahead_m is None or now - obstacles.t > self.frame_stale_s:
+            return None
+        if obstacles.ahead_frames < self.confirm_frames:
+            return None
+        return float(obstacles.ahead_m)
 
     def speed_cap(self, now: float, board: Board) -> float | None:
         """Linear speed allowed by the free space ahead: slow down towards the stop distance."""
         free = self.free_space_m(now, board)
+        camera = self.camera_ahead_m(now, board)
+        if camera is not None:
+            free = camera if free is None else min(free, camera)
         if free is None:
             return None
         cfg = self.cfg

@@ -191,8 +191,13 @@ def run_sim(
     *,
     stream: TextIO = sys.stderr,
     on_loop_ready: Callable[[asyncio.AbstractEventLoop, Firmware, Any], None] | None = None,
+    on_frame: Callable[[Any, Any], None] | None = None,
 ) -> SimRun:
-    """Build the world and the firmware, drive for ``options.duration_s`` of sim time."""
+    """Build the world and the firmware, drive for ``options.duration_s`` of sim time.
+
+    ``on_loop_ready(loop, firmware, faults)`` runs once the loop exists (to schedule scenario
+    events); ``on_frame(frame, world)`` sees every camera frame with the world at its frame
+    time (ground truth for evaluations)."""
     from drivers.sim.engine import SimWorld
     from drivers.sim.fakes import SimCamera, SimFaults, SimMotors, SimSonar
     from drivers.sim.world import WorldError, load_world
@@ -218,7 +223,7 @@ def run_sim(
         asyncio.set_event_loop(loop)
         with SimWorld(spec, body, seed=seed) as world:
             faults = SimFaults()
-            camera = SimCamera(world, faults, seed=seed * 4 + 1)
+            camera = SimCamera(world, faults, seed=seed * 4 + 1, on_frame=on_frame)
             sonar = SimSonar(world, faults, seed=seed * 4 + 2)
             motors = SimMotors(world, faults)
             runtime = Runtime(workers=cfg.loop.workers, device=device, charge=options.charge, seed=seed)

@@ -7,6 +7,7 @@ age. Times are loop seconds (monotonic on the robot, virtual in simulation).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from drivers.types import Frame, Range, RangeState, WheelCommand
 
@@ -89,6 +90,10 @@ class Board:
     verdict: SafetyVerdict | None = None
     #: the last VALID range reading
     last_valid_range: Range | None = None
+    #: the obstacle detector's latest result (robot.perception.obstacles.Obstacles)
+    obstacles: Any = None
+    #: the sonar reading fused with the camera's nearest obstacle ahead (eq 14)
+    fused: Any = None
     #: distance travelled (integrated commanded speed) since the start
     odometry_m: float = 0.0
     #: ``odometry_m`` when ``last_valid_range`` arrived

@@ -127,12 +127,17 @@ def test_obstacle_removed_lets_the_robot_resume_on_fresh_readings(room):
     def remove(loop, fw, faults, world):
         world.pin_obstacle("crate", 2.0, 2.6)
 
-    run = drive(room, 7.0, [(3.0, place), (5.0, remove)])
+    run = drive(room, 9.0, [(3.0, place), (5.0, remove)])
     stop = first_stop_after(run, 3.0)
     assert stop is not None and stop < 5.0
     assert first_move_after(run, stop) > 5.0  # nothing moves while the crate is there
     resumed = first_move_after(run, 5.0)
-    assert resumed is not None and resumed - 5.0 <= 3 * SONAR_PERIOD_S + CONTROL_PERIOD_S
+    # fresh echoes clear the sonar at once; the camera's background still holds the crate
+    # (a "ghost") until it is absorbed (absorb_frames still frames), then its stop holds
+    # camera_hold_s longer
+    detect, safety = run.config.detect, run.config.safety
+    bound = detect.absorb_frames / run.config.loop.camera_hz + safety.camera_hold_s + 0.5
+    assert resumed is not None and resumed - 5.0 <= bound
 
 
 def _set(name, value):

@@ -95,8 +95,12 @@ class SimCamera:
         seed: int = 0,
         noise_sigma: float = 2.0,
         phase_s: float = 0.0,
+        on_frame: Callable[[Frame, SimWorld], None] | None = None,
     ) -> None:
         self._loop: asyncio.AbstractEventLoop | None = None
+        #: called with each delivered frame while the world is still at its frame time (ground
+        #: truth for evaluation and datasets: ``world.render_labels()``, ``world.truth()``)
+        self.on_frame = on_frame
         self._handle: asyncio.TimerHandle | None = None
         self._latest: Frame | None = None
         #: (after_seq, future) of every pending ``wait_frame``
@@ -167,6 +171,8 @@ class SimCamera:
         frame = frame_from_yuv420(t_frame, seq, yuv420_from_rgb(rgb), self.size)
         self.frames_delivered = seq
         self._latest = frame
+        if self.on_frame is not None:
+            self.on_frame(frame, world)
         still_waiting = []
         for after_seq, waiter in self._waiters:
             if waiter.done():

@@ -176,13 +176,33 @@ def _wall_geoms(parent: ET.Element, k: int, wall: Wall, textures: dict[str, str]
     return names
 
 
+#: fraction of texels that carry the obstacle's surface marks (print, weave, scuffs)
+OBSTACLE_MARK_FRACTION = 0.3
+
+
+def _obstacle_material(obstacle: Obstacle) -> str:
+    return f"obstacle/{obstacle.name}"
+
+
+def _add_obstacle_materials(asset: ET.Element, spec: WorldSpec) -> None:
+    """Real obstacles are not flat colours: each gets a cube texture of its colour with
+    darker random marks (cardboard print, fabric weave, scuffs), seeded by MuJoCo's builtin."""
+    for obstacle in spec.obstacles:
+        r, g, b = obstacle.colour
+        name = _obstacle_material(obstacle)
+        _sub(asset, "texture", name=name, type="cube", builtin="flat", mark="random",
+             random=_f(OBSTACLE_MARK_FRACTION), width="32", height="32",
+             rgb1=_f(r, g, b), markrgb=_f(r * 0.55, g * 0.55, b * 0.55))
+        _sub(asset, "material", name=name, texture=name, specular="0.05")
+
+
 def _obstacle_geom(parent: ET.Element, obstacle: Obstacle, local: bool) -> str:
     name = f"obstacle/{obstacle.name}"
     height = obstacle.height_m
     assert height is not None
     x, y = (0.0, 0.0) if local else obstacle.at
     attrs = {
-        "name": name, "pos": _f(x, y, height / 2), "rgba": _f(*obstacle.colour, 1.0),
+        "name": name, "pos": _f(x, y, height / 2), "material": _obstacle_material(obstacle),
         "group": str(GROUP_WORLD), **_WORLD_CONTACT,
     }
     if obstacle.shape == "box":
@@ -254,6 +274,7 @@ def build_mjcf(spec: WorldSpec, body: RobotBody) -> MjcfWorld:
     asset = _sub(root, "asset")
     _add_texture_materials(asset, "wall", {r.wall_texture for r in spec.rooms})
     _add_texture_materials(asset, "floor", {r.floor_texture for r in spec.rooms})
+    _add_obstacle_materials(asset, spec)
     _sub(asset, "material", name="tape", rgba=_f(*spec.path.colour, 1.0), specular="0.1",
          shininess="0.2", reflectance="0")
 

@@ -1,0 +1,1 @@
+"""``robot eval``: the perception stages measured on real data and on simulated drives."""

@@ -1,0 +1,173 @@
+"""Obstacle detection measured on simulated drives (``robot eval detection --world NAME``).
+
+The firmware drives the world as in ``robot sim``; its ``detect`` task runs the detector on
+every frame with its own motion estimate (dead reckoning from its commands). For each frame
+the simulator renders the segmentation labels at the same instant, which gives:
+
+* **Block precision and recall**: the 8x8 blocks below the horizon. A block is an obstacle
+  block when at least half its pixels are labelled as an obstacle (any obstacle class);
+  detected when at least half its pixels are in the detector's obstacle mask. Blocks that are
+  mostly wall are not scored either way (a wall is no obstacle class, but the robot cannot
+  drive through it either); floor and tape blocks are negatives.
+* **Paper 000, Table II**: the detector against OpenCV's KAZE, Harris and Shi-Tomasi
+  (good-features-to-track) feature detectors on the same frames and region. Each method's
+  points per frame (ours: the centres of its detected obstacle blocks); *accuracy* is the
+  fraction of points that lie on obstacles (points on walls not counted), pooled over the
+  drive; the *ratio sequence* is eq 30, rs = np / np_i, the points in a frame over the points
+  in the frame before, averaged over the frames where both have points; *tracked* is the
+  fraction of the previous frame's points that pyramidal Lucas-Kanade flow carries onto a
+  point detected in the current frame (within 3 px), the stability the paper's "tracking"
+  refers to.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from robot.sim import SimOptions, run_sim
+
+#: segmentation labels (drivers.sim.mjcf.LABELS): obstacles are 5 and above
+_WALL = 3
+_FIRST_OBSTACLE = 5
+BASELINES = ("kaze", "harris", "shi-tomasi")
+
+
+@dataclass
+class _Points:
+    on_obstacle: int = 0
+    scored: int = 0
+    ratios: list[float] = field(default_factory=list)
+    tracked: list[float] = field(default_factory=list)
+    previous: np.ndarray | None = None
+
+    def add(self, points: np.ndarray, labels: np.ndarray, prev_gray: np.ndarray | None, gray: np.ndarray) -> None:
+        if points.size:
+            u = np.clip(points[:, 0].astype(int), 0, labels.shape[1] - 1)
+            v = np.clip(points[:, 1].astype(int), 0, labels.shape[0] - 1)
+            label = labels[v, u]
+            scored = label != _WALL
+            self.scored += int(np.count_nonzero(scored))
+            self.on_obstacle += int(np.count_nonzero(scored & (label >= _FIRST_OBSTACLE)))
+        previous = self.previous
+        if previous is not None and previous.size and points.size:
+            self.ratios.append(points.shape[0] / previous.shape[0])
+            if prev_gray is not None:
+                moved, status, _err = cv2.calcOpticalFlowPyrLK(
+                    prev_gray, gray, previous.astype(np.float32).reshape(-1, 1, 2), None, winSize=(15, 15), maxLevel=2
+                )
+                ok = status.reshape(-1) == 1
+                if ok.any():
+                    landed = moved.reshape(-1, 2)[ok]
+                    d = np.linalg.norm(landed[:, None, :] - points[None, :, :].astype(np.float32), axis=2)
+                    self.tracked.append(float(np.count_nonzero(d.min(axis=1) <= 3.0)) / previous.shape[0])
+                else:
+                    self.tracked.append(0.0)
+        self.previous = points
+
+    def figures(self) -> dict[str, float | None]:
+        return {
+            "accuracy": round(self.on_obstacle / self.scored, 4) if self.scored else None,
+            "ratio_sequence": round(float(np.mean(self.ratios)), 4) if self.ratios else None,
+            "tracked": round(float(np.mean(self.tracked)), 4) if self.tracked else None,
+            "points": self.scored,
+        }
+
+
+def _baseline_points(name: str, gray: np.ndarray, roi: np.ndarray) -> np.ndarray:
+    if name == "kaze":
+        keypoints = _KAZE.detect(gray, roi)
+        return np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
+    corners = cv2.goodFeaturesToTrack(
+        gray, maxCorners=200, qualityLevel=0.01, minDistance=5, mask=roi, useHarrisDetector=(name == "harris")
+    )
+    return corners.reshape(-1, 2) if corners is not None else np.zeros((0, 2), np.float32)
+
+
+_KAZE = cv2.KAZE_create()
+
+
+def _block_fraction(mask: np.ndarray) -> np.ndarray:
+    h, w = mask.shape
+    return mask.reshape(h // 8, 8, w // 8, 8).mean(axis=(1, 3))
+
+
+def evaluate_world(world: str, *, duration_s: float = 40.0, seed: int = 0) -> dict[str, Any]:
+    frames: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def on_frame(frame: Any, sim_world: Any) -> None:
+        frames[round(frame.t, 6)] = (frame.gray.copy(), sim_world.render_labels())
+
+    run = run_sim(
+        SimOptions(world=world, duration_s=duration_s, seed=seed, progress=False, plots=False),
+        stream=io.StringIO(), on_frame=on_frame,
+    )
+    detector = run.firmware.detector
+    first_row = detector.first_row
+    roi = np.zeros(detector.shape, np.uint8)
+    roi[first_row * 8 :] = 255
+    tp = fp = fn = 0
+    modes: dict[str, int] = {}
+    ours = _Points()
+    baselines = {name: _Points() for name in BASELINES}
+    prev_gray: np.ndarray | None = None
+    for t, obstacles in run.recorder.get("obstacles"):
+        entry = frames.get(round(t, 6))
+        if entry is None:
+            continue
+        gray, labels = entry
+        modes[obstacles.mode] = modes.get(obstacles.mode, 0) + 1
+        if obstacles.mode == "warming":
+            prev_gray = gray
+            continue
+        truth = _block_fraction(labels >= _FIRST_OBSTACLE) >= 0.5
+        wall = _block_fraction(labels == _WALL) >= 0.5
+        detected = _block_fraction(obstacles.mask > 0) >= 0.5
+        scored = ~wall
+        scored[:first_row] = False
+        tp += int(np.count_nonzero(detected & truth & scored))
+        fp += int(np.count_nonzero(detected & ~truth & scored))
+        fn += int(np.count_nonzero(~detected & truth & scored))
+        rows, cols = np.nonzero(detected & scored)
+        ours.add(np.stack([cols * 8 + 4, rows * 8 + 4], axis=1).astype(np.float32), labels, prev_gray, gray)
+        for name, points in baselines.items():
+            points.add(_baseline_points(name, gray, roi), labels, prev_gray, gray)
+        prev_gray = gray
+    precision = tp / (tp + fp) if tp + fp else 0.0
+    recall = tp / (tp + fn) if tp + fn else 0.0
+    table = {"dctdwt": ours.figures(), **{name: p.figures() for name, p in baselines.items()}}
+    return {
+        "world": run.spec.name,
+        "duration_s": duration_s,
+        "seed": seed,
+        "distance_m": round(run.world.distance_m, 3),
+        "frames": sum(modes.values()),
+        "modes": modes,
+        "blocks": {
+            "precision": round(precision, 4),
+            "recall": round(recall, 4),
+            "f": round(2 * precision * recall / (precision + recall), 4) if precision + recall else 0.0,
+            "tp": tp, "fp": fp, "fn": fn,
+        },
+        "table2": table,
+    }
+
+
+def format_world_result(result: dict[str, Any]) -> str:
+    b = result["blocks"]
+    lines = [
+        f"{result['world']}: {result['frames']} frames ({result['modes']}), {result['distance_m']} m driven",
+        f"  blocks: precision {b['precision']:.4f}  recall {b['recall']:.4f}  F {b['f']:.4f}"
+        f"  (tp {b['tp']}, fp {b['fp']}, fn {b['fn']})",
+        "  Table II    accuracy  ratio sequence  tracked  points",
+    ]
+    for name, row in result["table2"].items():
+        def fmt(v: Any) -> str:
+            return "-" if v is None else f"{v:.4f}"
+
+        lines.append(f"  {name:<11} {fmt(row['accuracy']):>8}  {fmt(row['ratio_sequence']):>14}  {fmt(row['tracked']):>7}  {row['points']:>6}")
+    return "\n".join(lines)

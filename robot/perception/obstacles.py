@@ -1,0 +1,302 @@
+"""Obstacle detection of paper 000 (section II.A): blockwise DCT/DWT change detection.
+
+One :class:`ObstacleDetector` per camera. Each frame (grey, float32) goes through:
+
+1. **The reference.** A robot standing still compares against the background model B, the
+   mean of its first N frames (eq 1), updated slowly where nothing changed. A moving robot
+   compares against the previous frame aligned to the current one by the floor-plane
+   homography of the motion between them (:mod:`robot.perception.motion`): without the
+   alignment a one-pixel shift floods the map with changed blocks.
+2. **Changed blocks** (``kernels.detect_changed_blocks``): per 8x8 block the DCT and Haar
+   features, the signed mean difference against the reference and the adaptive thresholds
+   lambda1..3 and T1 (eqs 4-13), in the mode the config names ("robust" or "literal").
+3. **Obstacles.** Changed blocks below the horizon are grouped (8-connected); a group is an
+   obstacle only if it holds at least ``min_blocks`` blocks and persists: some of its blocks
+   were changed in the previous frame too. Inside its blocks the pixel refinement
+   (``kernels.refine_mask``) gives a mask, whose lowest row is the ground contact point,
+   which the ground-plane geometry turns into the obstacle's distance and width
+   (:mod:`robot.perception.ranging`, eqs 14-20).
+
+The detector is stateful (its reference and the previous block map) and runs on one compute
+thread at a time: the loop's ``detect`` task awaits each frame before the next.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+import kernels
+from robot.config import DetectConfig
+from robot.geometry import GroundPlane
+from robot.perception.motion import PlanarMotion, floor_homography
+from robot.perception.ranging import FloorObstacle, obstacle_on_floor
+
+_OPEN = np.ones((3, 3), np.uint8)
+_CLOSE = np.ones((5, 5), np.uint8)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Obstacle:
+    """One detected obstacle in one frame.
+
+    ``bbox`` is (u0, v0, u1, v1) in pixels (exclusive ends); ``contact`` the ground contact
+    point (u, v); ``floor`` its position on the floor, or ``None`` when the contact point is
+    not below the horizon; ``blocks`` how many changed blocks make it.
+    """
+
+    bbox: tuple[int, int, int, int]
+    contact: tuple[float, float]
+    blocks: int
+    floor: FloorObstacle | None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Obstacles:
+    """What the detector found in the frame taken at ``t``.
+
+    ``mode`` is "warming" (background model not ready yet), "static" or "moving";
+    ``changed`` the (BH, BW) block map; ``mask`` the (H, W) uint8 pixel mask of all
+    obstacles; ``ahead_m`` / ``ahead_sigma_m`` the distance from the sonar's face to the
+    nearest obstacle inside the robot's corridor (``None`` if none).
+    """
+
+    t: float
+    mode: str
+    items: tuple[Obstacle, ...]
+    changed: np.ndarray
+    mask: np.ndarray
+    ahead_m: float | None = None
+    ahead_sigma_m: float = 0.0
+    #: consecutive frames (this one included) with an obstacle ahead
+    ahead_frames: int = 0
+
+    def __post_init__(self) -> None:
+        self.changed.flags.writeable = False
+        self.mask.flags.writeable = False
+
+
+class ChangeDetector:
+    """Steps 1 and 2 and the pixel mask: the part shared with background subtraction.
+
+    :meth:`static` compares against the background model (eq 1) and updates it; :meth:`moving`
+    against the previous frame aligned by a homography. Both return ``(changed, mask)``: the
+    (BH, BW) bool block map and the (H, W) uint8 pixel mask, or ``None`` while warming up.
+    """
+
+    def __init__(self, cfg: DetectConfig, shape: tuple[int, int]) -> None:
+        if shape[0] % 8 or shape[1] % 8:
+            raise ValueError(f"change detection needs an image size that is a multiple of 8; got {shape[1]}x{shape[0]}")
+        self.cfg = cfg
+        self.shape = shape
+        self.grid = (shape[0] // 8, shape[1] // 8)
+        self.background: np.ndarray | None = None
+        self.reference: kernels.ReferenceState | None = None
+        self.previous: np.ndarray | None = None
+        self._warmup: list[np.ndarray] = []
+        self._previous_static: np.ndarray | None = None
+        #: consecutive frames each block has been changed but still (see :meth:`_absorb`)
+        self._still = np.zeros(self.grid, np.int32)
+        self._refresh_row = 0
+        self._sigma_n = 0.0
+        self._frames = 0
+
+    def reset(self) -> None:
+        """Forget the background and the previous frame (e.g. after the camera was moved)."""
+        self.background = None
+        self.reference = None
+        self.previous = None
+        self._previous_static = None
+        self._still[:] = 0
+        self._warmup = []
+
+    def _noise(self, gray: np.ndarray) -> float:
+        if self._frames % self.cfg.noise_every == 0 or self._sigma_n == 0.0:
+            self._sigma_n = kernels.noise_sigma(gray)
+        self._frames += 1
+        return self._sigma_n
+
+    def _detect(self, gray: np.ndarray, reference: kernels.ReferenceState, against: np.ndarray,
+                first_row: int) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.cfg
+        _mean, changed = kernels.detect_changed_blocks(
+            gray, reference, sigma_n=self._noise(gray), n_frames=cfg.background_frames, k_noise=cfg.k_noise
+        )
+        changed[:first_row] = False
+        mask = kernels.refine_mask(gray, against, changed, threshold=cfg.pixel_threshold, grow=1)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _CLOSE)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _OPEN)
+        return changed, mask
+
+    def static(self, gray: np.ndarray, *, first_row: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+        """Against the background model: the mean (literal) or median (robust) of the first N
+        frames (eq 1), then updated with rate ``alpha`` where the mask is clear and
+        ``alpha_masked`` where it is not."""
+        self.previous = gray
+        if self.background is None:
+            self._warmup.append(gray)
+            if len(self._warmup) < self.cfg.background_frames:
+                return None
+            stack = np.stack(self._warmup)
+            if self.cfg.mode == "robust":
+                # eq 1 reads B = mean of N frames; the robust reading takes the per-pixel median,
+                # so someone walking through during the warm-up leaves no ghost behind
+                self.background = np.ascontiguousarray(np.median(stack, axis=0).astype(np.float32))
+            else:
+                self.background = kernels.background_init(stack)
+            self._warmup = []
+            self.reference = kernels.ReferenceState(self.background, self.cfg.mode)
+        else:
+            assert self.reference is not None
+            # the background drifts slowly: refresh a band of block rows per frame
+            rows = max(1, self.grid[0] // self.cfg.refresh_fraction)
+            n = min(rows, self.grid[0] - self._refresh_row)
+            self.reference.refresh_rows(self.background, self._refresh_row, n)
+            self._refresh_row = (self._refresh_row + n) % self.grid[0]
+        previous = self._previous_static
+        self._previous_static = gray
+        changed, mask = self._detect(gray, self.reference, self.background, first_row)
+        kernels.background_update(self.background, gray, mask, self.cfg.alpha, self.cfg.alpha_masked)
+        if previous is not None and self.cfg.absorb_frames > 0:
+            self._absorb(gray, previous, changed)
+        return changed, mask
+
+    def _absorb(self, gray: np.ndarray, previous: np.ndarray, changed: np.ndarray) -> None:
+        """A block that differs from the background but has not changed between frames for
+        ``absorb_frames`` frames joins the background: an object that stopped, or the ghost an
+        object leaves where it stood while the background was built."""
+        bh, bw = self.grid
+        still = cv2.resize(cv2.absdiff(gray, previous), (bw, bh), interpolation=cv2.INTER_AREA) < self.cfg.still_threshold
+        counting = changed & still
+        self._still = np.where(counting, self._still + 1, 0).astype(np.int32)
+        ripe = self._still >= self.cfg.absorb_frames
+        if ripe.any():
+            assert self.background is not None
+            block = np.kron(ripe, np.ones((8, 8), bool))
+            self.background[block] = gray[block]
+            self._still[ripe] = 0
+            rows = np.flatnonzero(ripe.any(axis=1))
+            assert self.reference is not None
+            self.reference.refresh_rows(self.background, int(rows[0]), int(rows[-1] - rows[0] + 1))
+
+    def moving(self, gray: np.ndarray, homography: np.ndarray, *, first_row: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+        """Against the previous frame warped by ``homography`` (current pixel -> previous pixel)."""
+        previous, self.previous = self.previous, gray
+        self.background, self.reference, self._warmup = None, None, []
+        self._previous_static = None
+        self._still[:] = 0
+        if previous is None:
+            return None
+        aligned = cv2.warpPerspective(
+            previous, homography, (self.shape[1], self.shape[0]),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
+        )
+        return self._detect(gray, kernels.ReferenceState(aligned, self.cfg.mode), aligned, first_row)
+
+
+class ObstacleDetector:
+    """Blockwise DCT/DWT obstacle detection with a background model or an aligned reference."""
+
+    def __init__(self, cfg: DetectConfig, ground: GroundPlane, *, sonar_x_m: float, half_width_m: float) -> None:
+        cam = ground.camera
+        self.cfg = cfg
+        self.ground = ground
+        self.sonar_x_m = sonar_x_m
+        self.corridor_m = half_width_m + cfg.corridor_margin_m
+        self.shape = (cam.height_px, cam.width_px)
+        self.change = ChangeDetector(cfg, self.shape)
+        self.grid = self.change.grid
+        #: first block row wholly below the horizon
+        self.first_row = max(0, int(math.ceil((ground.horizon_v() + 1) / 8)))
+        self._previous_changed: np.ndarray | None = None
+        self._ahead_frames = 0
+        #: the last obstacle ahead, held while a new background warms up
+        self._held: tuple[float, float, float, int] | None = None
+
+    def reset(self) -> None:
+        self.change.reset()
+        self._previous_changed = None
+        self._ahead_frames = 0
+
+    def process(self, t: float, gray: np.ndarray, motion: PlanarMotion | None) -> Obstacles:
+        """Detect in ``gray`` ((H, W) float32) taken at ``t``; ``motion`` is the robot's motion
+        on the floor since the previous frame, or ``None`` when it stood still."""
+        if gray.shape != self.shape or gray.dtype != np.float32:
+            raise ValueError(f"frame must be {self.shape} float32; got {gray.shape} {gray.dtype}")
+        if motion is None:
+            result = self.change.static(gray, first_row=self.first_row)
+            mode = "static"
+        else:
+            result = self.change.moving(gray, floor_homography(self.ground, motion), first_row=self.first_row)
+            mode = "moving"
+        if result is None:
+            self._previous_changed = None
+            held = self._held
+            if held is not None and t - held[0] <= self.cfg.hold_s:
+                # a new reference is warming up: what was ahead a moment ago is still there
+                return Obstacles(t, "warming", (), np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8),
+                                 held[1], held[2], held[3])
+            self._ahead_frames = 0
+            return self._empty(t, "warming")
+        changed, mask = result
+        items, obstacle_mask = self._obstacles(changed, mask)
+        self._previous_changed = changed
+        ahead, sigma = self._nearest_ahead(items)
+        self._ahead_frames = self._ahead_frames + 1 if ahead is not None else 0
+        if ahead is not None:
+            self._held = (t, ahead, sigma, self._ahead_frames)
+        return Obstacles(t, mode, items, changed, obstacle_mask, ahead, sigma, self._ahead_frames)
+
+    def _empty(self, t: float, mode: str) -> Obstacles:
+        return Obstacles(t, mode, (), np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8))
+
+    def _obstacles(self, changed: np.ndarray, mask: np.ndarray) -> tuple[tuple[Obstacle, ...], np.ndarray]:
+        """Connected groups of changed blocks that persist, with their masks and floor points."""
+        previous = self._previous_changed
+        persistent = np.zeros_like(changed)
+        if previous is not None:
+            persistent = changed & (cv2.dilate(previous.astype(np.uint8), _OPEN) > 0)
+        n, labels, stats, _centroids = cv2.connectedComponentsWithStats(changed.astype(np.uint8), connectivity=8)
+        out_mask = np.zeros(self.shape, np.uint8)
+        items = []
+        for g in range(1, n):
+            if stats[g, cv2.CC_STAT_AREA] < self.cfg.min_blocks:
+                continue
+            group = labels == g
+            if not (group & persistent).any():
+                continue
+            bx, by = stats[g, cv2.CC_STAT_LEFT], stats[g, cv2.CC_STAT_TOP]
+            bw, bh = stats[g, cv2.CC_STAT_WIDTH], stats[g, cv2.CC_STAT_HEIGHT]
+            u0, v0, u1, v1 = bx * 8, by * 8, (bx + bw) * 8, (by + bh) * 8
+            pixels = np.kron(group[by : by + bh, bx : bx + bw], np.ones((8, 8), bool)) & (mask[v0:v1, u0:u1] > 0)
+            rows = np.flatnonzero(pixels.any(axis=1))
+            # an obstacle stands up from the floor: a sliver (a misaligned tape edge) is not one
+            if rows.size < self.cfg.min_height_px or np.count_nonzero(pixels) < self.cfg.min_pixels:
+                continue
+            out_mask[v0:v1, u0:u1][pixels] = 255
+            bottom = int(rows[-1])
+            cols = np.flatnonzero(pixels[bottom])
+            contact_u = u0 + float(cols.mean()) + 0.5
+            contact_v = v0 + bottom + 1.0
+            floor = obstacle_on_floor(
+                self.ground, contact_u, contact_v, u0 + float(cols[0]), u0 + float(cols[-1]) + 1.0,
+                sonar_x_m=self.sonar_x_m,
+            )
+            items.append(Obstacle((u0, v0 + int(rows[0]), u1, v0 + bottom + 1), (contact_u, contact_v), int(stats[g, cv2.CC_STAT_AREA]), floor))
+        return tuple(items), out_mask
+
+    def _nearest_ahead(self, items: tuple[Obstacle, ...]) -> tuple[float | None, float]:
+        best: FloorObstacle | None = None
+        for item in items:
+            f = item.floor
+            if f is None or f.distance_m > self.cfg.max_range_m:
+                continue
+            # inside the corridor the robot sweeps, counting the obstacle's own half width
+            if abs(f.y_m) - f.width_m / 2 > self.corridor_m:
+                continue
+            if best is None or f.distance_m < best.distance_m:
+                best = f
+        return (best.distance_m, best.sigma_m) if best is not None else (None, 0.0)
