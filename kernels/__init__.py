@@ -30,7 +30,12 @@ from kernels.errors import KernelCacheError, KernelError, KernelInputError
 _check_numba_cache()
 
 from kernels._checks import MODES  # noqa: E402
-from kernels.background import background_init, background_update, refine_mask  # noqa: E402
+from kernels.background import (  # noqa: E402
+    background_init,
+    background_update,
+    block_abs_diff,
+    refine_mask,
+)
 from kernels.detect import (  # noqa: E402
     BlockFeatures,
     ReferenceState,
@@ -52,6 +57,7 @@ __all__ = [
     "ReferenceState",
     "background_init",
     "background_update",
+    "block_abs_diff",
     "block_dct",
     "block_features",
     "block_haar",

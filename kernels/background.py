@@ -273,3 +273,38 @@ def _pair_finite(a, b):
         if not np.isfinite(acc[c]):
             return False
     return True
+
+
+def block_abs_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean ``|a - b|`` over each 8x8 block: (BH, BW) float32 (how much each block changed
+    between two frames; the detection stage uses it to tell a still block from a moving one)."""
+    grid = check_image("a", a, finite=False)
+    check_image("b", b, like=a.shape, finite=False)
+    out = np.empty(grid, _F32)
+    _block_abs_diff(a, b, out)
+    if not _all_finite(out.reshape(-1)):  # a NaN or inf pixel makes its block's mean one
+        check_finite("a", a)
+        check_finite("b", b)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_abs_diff(a, b, out):
+    h, w = a.shape
+    bw = w // BLOCK
+    row = np.zeros(bw, _F32)
+    scale = _F32(1.0 / (BLOCK * BLOCK))
+    for r in range(h):
+        if r % BLOCK == 0:
+            row[:] = 0
+        ar = a[r]
+        br = b[r]
+        for j in range(bw):
+            s = _F32(0.0)
+            for c in range(j * BLOCK, j * BLOCK + BLOCK):
+                s += np.abs(ar[c] - br[c])
+            row[j] += s
+        if r % BLOCK == BLOCK - 1:
+            o = out[r // BLOCK]
+            for j in range(bw):
+                o[j] = row[j] * scale

@@ -258,3 +258,10 @@ def refine_mask(
         near = ndimage.binary_dilation(changed, structure=np.ones((2 * grow + 1,) * 2, bool))
     inside = np.kron(near, np.ones((BLOCK, BLOCK), bool))
     return np.where(inside & (np.abs(frame - bg) > threshold), np.uint8(255), np.uint8(0))
+
+
+def block_abs_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean ``|a - b|`` over each 8x8 block."""
+    check_image("a", a)
+    check_image("b", b, like=a.shape)
+    return np.abs(blocks(a) - blocks(b)).mean(axis=(-2, -1)).astype(np.float32)

@@ -62,3 +62,79 @@ def _quantiles_ms(samples_s: list[float]) -> tuple[float, ...]:
     if len(samples_s) < 20:
         return ()
     return tuple(float(v) * 1e3 for v in np.percentile(samples_s, COST_PERCENTILES))
+
+
+def _synthetic_stream(width: int, height: int, frames: int, seed: int) -> list[np.ndarray]:
+    """A textured static scene with sensor noise and a bright object crossing it."""
+    from robot.bench_kernels import scene
+
+    rng = np.random.default_rng(seed)
+    background = scene(width, height, seed)
+    out = []
+    for k in range(frames):
+        frame = background + rng.normal(0.0, 2.0, background.shape).astype(np.float32)
+        x = (k * 3) % max(1, width - 64)
+        frame[height // 3 : height // 3 + 48, x : x + 64] = 235.0
+        out.append(np.ascontiguousarray(np.clip(frame, 0, 255).astype(np.float32)))
+    return out
+
+
+def bench_stage(width: int, height: int, *, repeats: int = 300, seed: int = 0) -> dict[str, Any]:
+    """The whole detection stage of a robot standing still (``ChangeDetector.static``: the
+    fused kernel, pixel refinement, morphology, background update, the rolling refresh of the
+    background's features, the absorption of still blocks), per frame, one thread; and the
+    same stage on :mod:`kernels.reference` ("doing the same work")."""
+    import time
+
+    import numba
+
+    import kernels
+    from kernels import reference
+    from robot.config import DetectConfig
+    from robot.perception.obstacles import ChangeDetector
+
+    cfg = DetectConfig()
+    frames = _synthetic_stream(width, height, cfg.background_frames + repeats + 1, seed)
+
+    def run(ops: Any, count: int) -> np.ndarray:
+        detector = ChangeDetector(cfg, (height, width), ops=ops)
+        for frame in frames[: cfg.background_frames]:
+            detector.static(frame)
+        times = []
+        for frame in frames[cfg.background_frames : cfg.background_frames + count]:
+            t0 = time.perf_counter_ns()
+            detector.static(frame)
+            times.append(time.perf_counter_ns() - t0)
+        return np.array(times) / 1e6
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        kernels.warm_up()
+        fast = run(kernels, repeats)
+        slow = run(reference, max(20, repeats // 10))
+    finally:
+        numba.set_num_threads(before)
+    from robot.bench_kernels import PI4_FACTOR
+
+    median = float(np.median(fast))
+    ref = float(np.median(slow))
+    return {
+        "median_ms": round(median, 4),
+        "p99_ms": round(float(np.percentile(fast, 99)), 4),
+        "reference_ms": round(ref, 4),
+        "speedup": round(ref / median, 1),
+        "pi4_ms_estimate": round(median * PI4_FACTOR, 3),
+        "threads": 1,
+        "frames": int(fast.size),
+    }
+
+
+def bench_all(*, repeats: int = 200, seed: int = 0) -> dict[str, Any]:
+    """``robot bench``: every kernel, and the whole detection stage at 320x240 and 640x480."""
+    from robot.bench_kernels import bench_kernels
+
+    result = bench_kernels(repeats=repeats, seed=seed)
+    for width, height in ((320, 240), (640, 480)):
+        result["kernels"][f"detect_{width}x{height}"] = bench_stage(width, height, repeats=max(100, repeats), seed=seed)
+    return result

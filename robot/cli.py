@@ -68,8 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0, help="seed of the simulated drive (--world)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
 
-    bench = sub.add_parser("bench", help="measure costs on this machine")
-    bench_sub = bench.add_subparsers(dest="bench_command", required=True, parser_class=_Parser)
+    bench = sub.add_parser("bench", help="measure the kernels and the detection stage on this machine")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--repeats", type=int, default=200, help="timed calls per entry (default 200)")
+    bench_sub = bench.add_subparsers(dest="bench_command", required=False, parser_class=_Parser)
     tasks = bench_sub.add_parser("tasks", help="per-task step costs for the simulation's cost model")
     tasks.add_argument("--world", default="office")
     tasks.add_argument("--duration", type=_positive_float("--duration"), default=30.0)
@@ -161,6 +163,24 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.bench_command is None:
+        from robot.bench import bench_all
+        from robot.bench_kernels import format_table as kernel_table
+
+        if not 1 <= args.repeats <= 100000:
+            raise UsageError(f"`--repeats` must be in [1, 100000]; got {args.repeats}")
+        result = bench_all(repeats=args.repeats)
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            print(kernel_table(result))
+            for size in ("320x240", "640x480"):
+                row = result["kernels"][f"detect_{size}"]
+                print(
+                    f"detect_{size} (whole stage, 1 thread): median {row['median_ms']} ms, p99 {row['p99_ms']} ms, "
+                    f"reference {row['reference_ms']} ms (x{row['speedup']}), Pi 4 ~{row['pi4_ms_estimate']} ms (x10, estimate)"
+                )
+        return 0
     from robot.bench import bench_tasks
 
     result = bench_tasks(world=args.world, duration_s=args.duration, seed=args.seed, write=args.write)

@@ -116,7 +116,7 @@ class DetectConfig:
     #: "still": the block's mean frame-to-frame difference is below this (grey levels)
     still_threshold: float = field(default=3.0, metadata=_num(0.0, 255.0))
     #: the background's block features are refreshed 1/this of the rows per frame
-    refresh_fraction: int = field(default=8, metadata=_num(1, 64))
+    refresh_fraction: int = field(default=15, metadata=_num(1, 64))
     #: scale of the noise threshold lambda1
     k_noise: float = field(default=1.0, metadata=_num(0.0, 20.0))
     #: re-estimate the sensor noise every this many frames

@@ -814,3 +814,16 @@ def test_same_tests_pass_without_jit():
     )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
     assert " passed" in proc.stdout and " failed" not in proc.stdout
+
+
+def test_block_abs_diff_matches_its_reference_and_refuses_nan():
+    from kernels import reference as R
+
+    a = texture(seed=31)
+    b = texture(seed=32)
+    np.testing.assert_allclose(K.block_abs_diff(a, b), R.block_abs_diff(a, b), rtol=1e-5, atol=1e-4)
+    assert not K.block_abs_diff(a, a).any()
+    bad = a.copy()
+    bad[9, 17] = np.nan
+    with pytest.raises(K.KernelInputError, match="`a`.*row 9, column 17"):
+        K.block_abs_diff(bad, b)

@@ -169,6 +169,10 @@ METHODS = ("dctdwt", "dctdwt-literal", "mog2", "knn")
 
 def evaluate_cdnet(root: str | Path, *, methods: tuple[str, ...] = METHODS, cfg: DetectConfig | None = None) -> dict:
     dataset = load_cdnet(root)
+    if any(name.startswith("dctdwt") for name in methods):
+        import kernels
+
+        kernels.warm_up()  # compile (or load from Numba's cache) before anything is timed
     runners: dict[str, Method] = {}
     for name in methods:
         if name == "dctdwt":

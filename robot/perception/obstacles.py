@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -36,7 +37,6 @@ from robot.perception.motion import PlanarMotion, floor_homography
 from robot.perception.ranging import FloorObstacle, obstacle_on_floor
 
 _OPEN = np.ones((3, 3), np.uint8)
-_CLOSE = np.ones((5, 5), np.uint8)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -87,14 +87,17 @@ class ChangeDetector:
     (BH, BW) bool block map and the (H, W) uint8 pixel mask, or ``None`` while warming up.
     """
 
-    def __init__(self, cfg: DetectConfig, shape: tuple[int, int]) -> None:
+    def __init__(self, cfg: DetectConfig, shape: tuple[int, int], *, ops: Any = kernels) -> None:
+        """``ops`` is the module with the kernels: :mod:`kernels`, or :mod:`kernels.reference`
+        for the same stage done the slow way (the bench compares the two)."""
         if shape[0] % 8 or shape[1] % 8:
             raise ValueError(f"change detection needs an image size that is a multiple of 8; got {shape[1]}x{shape[0]}")
         self.cfg = cfg
+        self.ops = ops
         self.shape = shape
         self.grid = (shape[0] // 8, shape[1] // 8)
         self.background: np.ndarray | None = None
-        self.reference: kernels.ReferenceState | None = None
+        self.reference: Any = None
         self.previous: np.ndarray | None = None
         self._warmup: list[np.ndarray] = []
         self._previous_static: np.ndarray | None = None
@@ -115,20 +118,20 @@ class ChangeDetector:
 
     def _noise(self, gray: np.ndarray) -> float:
         if self._frames % self.cfg.noise_every == 0 or self._sigma_n == 0.0:
-            self._sigma_n = kernels.noise_sigma(gray)
+            self._sigma_n = self.ops.noise_sigma(gray)
         self._frames += 1
         return self._sigma_n
 
-    def _detect(self, gray: np.ndarray, reference: kernels.ReferenceState, against: np.ndarray,
+    def _detect(self, gray: np.ndarray, reference: Any, against: np.ndarray,
                 first_row: int) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.cfg
-        _mean, changed = kernels.detect_changed_blocks(
+        _mean, changed = self.ops.detect_changed_blocks(
             gray, reference, sigma_n=self._noise(gray), n_frames=cfg.background_frames, k_noise=cfg.k_noise
         )
         changed[:first_row] = False
-        mask = kernels.refine_mask(gray, against, changed, threshold=cfg.pixel_threshold, grow=1)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _CLOSE)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _OPEN)
+        mask = self.ops.refine_mask(gray, against, changed, threshold=cfg.pixel_threshold, grow=1)
+        # a 5x5 majority (binary median) filter: fills pinholes and drops specks in one pass
+        mask = cv2.threshold(cv2.blur(mask, (5, 5), borderType=cv2.BORDER_REPLICATE), 127, 255, cv2.THRESH_BINARY)[1]
         return changed, mask
 
     def static(self, gray: np.ndarray, *, first_row: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
@@ -146,9 +149,9 @@ class ChangeDetector:
                 # so someone walking through during the warm-up leaves no ghost behind
                 self.background = np.ascontiguousarray(np.median(stack, axis=0).astype(np.float32))
             else:
-                self.background = kernels.background_init(stack)
+                self.background = self.ops.background_init(stack)
             self._warmup = []
-            self.reference = kernels.ReferenceState(self.background, self.cfg.mode)
+            self.reference = self.ops.ReferenceState(self.background, self.cfg.mode)
         else:
             assert self.reference is not None
             # the background drifts slowly: refresh a band of block rows per frame
@@ -159,7 +162,7 @@ class ChangeDetector:
         previous = self._previous_static
         self._previous_static = gray
         changed, mask = self._detect(gray, self.reference, self.background, first_row)
-        kernels.background_update(self.background, gray, mask, self.cfg.alpha, self.cfg.alpha_masked)
+        self.ops.background_update(self.background, gray, mask, self.cfg.alpha, self.cfg.alpha_masked)
         if previous is not None and self.cfg.absorb_frames > 0:
             self._absorb(gray, previous, changed)
         return changed, mask
@@ -168,8 +171,7 @@ class ChangeDetector:
         """A block that differs from the background but has not changed between frames for
         ``absorb_frames`` frames joins the background: an object that stopped, or the ghost an
         object leaves where it stood while the background was built."""
-        bh, bw = self.grid
-        still = cv2.resize(cv2.absdiff(gray, previous), (bw, bh), interpolation=cv2.INTER_AREA) < self.cfg.still_threshold
+        still = self.ops.block_abs_diff(gray, previous) < self.cfg.still_threshold
         counting = changed & still
         self._still = np.where(counting, self._still + 1, 0).astype(np.int32)
         ripe = self._still >= self.cfg.absorb_frames
@@ -194,7 +196,7 @@ class ChangeDetector:
             previous, homography, (self.shape[1], self.shape[0]),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
         )
-        return self._detect(gray, kernels.ReferenceState(aligned, self.cfg.mode), aligned, first_row)
+        return self._detect(gray, self.ops.ReferenceState(aligned, self.cfg.mode), aligned, first_row)
 
 
 class ObstacleDetector:
