@@ -156,8 +156,8 @@ class Firmware:
             self.board.obstacles = None
             return
         motion = None
-        if previous is not None and self.odometry.moving_since(
-            frame.t - 0.5, speed_m_s=self.cfg.detect.still_speed_m_s
+        if previous is not None and self.odometry.moving_between(
+            frame.t - 0.5, frame.t, speed_m_s=self.cfg.detect.still_speed_m_s
         ):
             motion = self.odometry.motion_between(previous[1], frame.t)
             if motion is None:

@@ -86,20 +86,24 @@ class Odometry:
         """The command ``(linear_m_s, angular_rad_s)`` applies from ``t`` on."""
         if self._t is not None and t > self._t:
             dt = t - self._t
-            # first-order lag: the speed moves towards the previous command over dt
-            a = 1.0 - math.exp(-dt / self.lag_s) if self.lag_s > 0 else 1.0
-            v0, w0 = self._v, self._w
-            v1, w1 = v0 + a * (self._cmd[0] - v0), w0 + a * (self._cmd[1] - w0)
-            v, w = (v0 + v1) / 2, (w0 + w1) / 2
+            # first-order lag towards the command in force since self._t: the exact speed at
+            # the end, and the exact mean speed over the interval (which moves the robot)
+            decay = math.exp(-dt / self.lag_s) if self.lag_s > 0 else 0.0
+            mean_factor = (self.lag_s / dt) * (1.0 - decay) if self.lag_s > 0 else 0.0
+            cv, cw = self._cmd
+            v = cv + (self._v - cv) * mean_factor
+            w = cw + (self._w - cw) * mean_factor
             x, y, th = self._pose
             step = PlanarMotion.from_speeds(v, w, dt)
             c, s = math.cos(th), math.sin(th)
             self._pose = (x + c * step.dx_m - s * step.dy_m, y + s * step.dx_m + c * step.dy_m, th + step.dtheta_rad)
-            self._v, self._w = v1, w1
+            self._v = cv + (self._v - cv) * decay
+            self._w = cw + (self._w - cw) * decay
         if self._t is None or t >= self._t:
             self._t = t
             self._cmd = (linear_m_s, angular_rad_s)
-            self._log.append((t, *self._pose, abs(self._v) + abs(self._w) * 0.1))
+            # the speed now, and the command from now on (either may be the larger one)
+            self._log.append((t, *self._pose, max(abs(self._v) + abs(self._w) * 0.1, abs(linear_m_s) + abs(angular_rad_s) * 0.1)))
             while self._log and self._log[0][0] < t - self.history_s:
                 self._log.pop(0)
 
@@ -118,11 +122,23 @@ class Odometry:
         c, s = math.cos(th), math.sin(th)
         return (x + c * step.dx_m - s * step.dy_m, y + s * step.dx_m + c * step.dy_m, th + step.dtheta_rad)
 
-    def moving_since(self, t: float, *, speed_m_s: float) -> bool:
-        """Whether the (lagged) speed exceeded ``speed_m_s`` at any time after ``t``."""
-        if abs(self._v) > speed_m_s or abs(self._w) * 0.1 > speed_m_s:
+    def speed_at(self, t: float) -> tuple[float, float]:
+        """(linear, angular) speed at ``t`` >= the last command, following the lag."""
+        if self._t is None:
+            return (0.0, 0.0)
+        decay = math.exp(-max(0.0, t - self._t) / self.lag_s) if self.lag_s > 0 else 0.0
+        cv, cw = self._cmd
+        return (cv + (self._v - cv) * decay, cw + (self._w - cw) * decay)
+
+    def moving_between(self, t0: float, t1: float, *, speed_m_s: float, arm_m: float = 0.1) -> bool:
+        """Whether the (lagged) speed exceeded ``speed_m_s`` between ``t0`` and ``t1``; a turn
+        counts by the speed of a point ``arm_m`` from the axle."""
+        def fast(v: float, w: float) -> bool:
+            return abs(v) > speed_m_s or abs(w) * arm_m > speed_m_s
+
+        if fast(*self.speed_at(t1)):
             return True
-        return any(entry[4] > speed_m_s for entry in self._log if entry[0] >= t)
+        return any(t0 <= entry[0] <= t1 and entry[4] > speed_m_s for entry in self._log)
 
     def motion_between(self, t0: float, t1: float) -> PlanarMotion | None:
         """The robot's motion from ``t0`` to ``t1`` in its frame at ``t0``."""

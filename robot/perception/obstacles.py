@@ -101,7 +101,7 @@ class ChangeDetector:
         self.previous: np.ndarray | None = None
         self._warmup: list[np.ndarray] = []
         self._previous_static: np.ndarray | None = None
-        #: consecutive frames each block has been changed but still (see :meth:`_absorb`)
+        #: consecutive frames each block has been still (see :meth:`_absorb`)
         self._still = np.zeros(self.grid, np.int32)
         self._refresh_row = 0
         self._sigma_n = 0.0
@@ -172,9 +172,8 @@ class ChangeDetector:
         ``absorb_frames`` frames joins the background: an object that stopped, or the ghost an
         object leaves where it stood while the background was built."""
         still = self.ops.block_abs_diff(gray, previous) < self.cfg.still_threshold
-        counting = changed & still
-        self._still = np.where(counting, self._still + 1, 0).astype(np.int32)
-        ripe = self._still >= self.cfg.absorb_frames
+        self._still = np.where(still, self._still + 1, 0).astype(np.int32)
+        ripe = changed & (self._still >= self.cfg.absorb_frames)
         if ripe.any():
             assert self.background is not None
             block = np.kron(ripe, np.ones((8, 8), bool))
@@ -273,7 +272,8 @@ class ObstacleDetector:
             bx, by = stats[g, cv2.CC_STAT_LEFT], stats[g, cv2.CC_STAT_TOP]
             bw, bh = stats[g, cv2.CC_STAT_WIDTH], stats[g, cv2.CC_STAT_HEIGHT]
             u0, v0, u1, v1 = bx * 8, by * 8, (bx + bw) * 8, (by + bh) * 8
-            pixels = np.kron(group[by : by + bh, bx : bx + bw], np.ones((8, 8), bool)) & (mask[v0:v1, u0:u1] > 0)
+            local = group[by : by + bh, bx : bx + bw]
+            pixels = np.kron(local, np.ones((8, 8), bool)) & (mask[v0:v1, u0:u1] > 0)
             rows = np.flatnonzero(pixels.any(axis=1))
             # an obstacle stands up from the floor: a sliver (a misaligned tape edge) is not one
             if rows.size < self.cfg.min_height_px or np.count_nonzero(pixels) < self.cfg.min_pixels:
@@ -302,3 +302,4 @@ class ObstacleDetector:
             if best is None or f.distance_m < best.distance_m:
                 best = f
         return (best.distance_m, best.sigma_m) if best is not None else (None, 0.0)
+

@@ -1,0 +1,279 @@
+"""The detection stage: geometry, fusion, motion, the detector on synthetic scenes, CDnet input."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.types import Range, RangeState
+from robot.app import ground_plane
+from robot.cli import main
+from robot.config import Config, DetectConfig
+from robot.eval.cdnet import DatasetError, Score, evaluate_cdnet, load_cdnet
+from robot.perception.motion import Odometry, PlanarMotion, floor_homography, floor_to_image
+from robot.perception.obstacles import ChangeDetector, ObstacleDetector
+from robot.perception.ranging import camera_distance_literal, fuse_range, obstacle_on_floor
+
+CFG = Config()
+GROUND = ground_plane(CFG)
+
+
+def floor_pixel(x_m: float, y_m: float) -> tuple[float, float]:
+    u, v, w = floor_to_image(GROUND) @ np.array([x_m, y_m, 1.0])
+    return u / w, v / w
+
+
+# -- geometry -------------------------------------------------------------------------------
+
+
+def test_floor_to_image_inverts_pixel_to_floor():
+    for x, y in [(0.3, 0.0), (0.5, 0.1), (1.2, -0.3), (2.0, 0.4)]:
+        u, v = floor_pixel(x, y)
+        fx, fy, below = GROUND.pixel_to_floor(np.array([u]), np.array([v]))
+        assert below[0]
+        assert fx[0] == pytest.approx(x, abs=1e-6) and fy[0] == pytest.approx(y, abs=1e-6)
+
+
+@pytest.mark.parametrize("x_m", [0.3, 0.6, 1.0, 1.8])
+def test_obstacle_distance_and_width_from_its_ground_contact(x_m):
+    half = 0.1
+    u0, v = floor_pixel(x_m, half)
+    u1, _ = floor_pixel(x_m, -half)
+    uc, _ = floor_pixel(x_m, 0.0)
+    # the contact pixel row's lower edge: obstacle_on_floor takes continuous coordinates
+    found = obstacle_on_floor(GROUND, uc + 0.5, v + 0.5, u0 + 0.5, u1 + 0.5, sonar_x_m=0.09)
+    assert found is not None
+    assert found.x_m == pytest.approx(x_m, rel=1e-6)
+    assert found.distance_m == pytest.approx(x_m - 0.09, rel=1e-6)
+    assert found.width_m == pytest.approx(2 * half, rel=1e-4)
+    assert 0.0 < found.sigma_m < 0.05 * x_m**2 + 0.01  # grows with distance squared
+
+
+def test_contact_above_the_horizon_has_no_floor_point():
+    assert obstacle_on_floor(GROUND, 160.0, 5.0, 150.0, 170.0, sonar_x_m=0.09) is None
+
+
+def test_literal_camera_distance_is_in_pixels_as_printed():
+    # O bottom centre, Q the contact point: the printed formula gives |sin(b)| * |OQ| pixels
+    h = camera_distance_literal((160.0, 240.0), (1.0, 0.0), (160.0, 200.0))
+    assert h == pytest.approx(abs(math.sin((160.0) / math.hypot(160, 200))) * 40.0)
+
+
+# -- fusion (eq 14) -------------------------------------------------------------------------
+
+
+def test_fusion_weights_agreeing_readings_by_their_variance():
+    sonar = Range(1.0, RangeState.VALID, 1.00, sigma_m=0.01)
+    fused = fuse_range(sonar, 1.02, 0.02, 0.99, max_camera_age_s=0.1)
+    assert fused.sources == ("sonar", "camera")
+    assert 1.00 < fused.range_m < 1.01  # the sonar is the more precise
+    assert fused.sigma_m < 0.01
+
+
+def test_fusion_takes_the_nearer_when_they_disagree():
+    sonar = Range(1.0, RangeState.VALID, 1.5, sigma_m=0.01)
+    assert fuse_range(sonar, 0.4, 0.02, 0.99, max_camera_age_s=0.1).range_m == 0.4
+    assert fuse_range(sonar, 3.0, 0.02, 0.99, max_camera_age_s=0.1).range_m == 1.5
+
+
+def test_fusion_never_makes_a_failed_or_stale_sonar_healthy_and_ignores_old_camera_values():
+    failed = Range(1.0, RangeState.FAILED)
+    assert fuse_range(failed, 0.5, 0.02, 1.0, max_camera_age_s=0.1).state is RangeState.FAILED
+    quiet = Range(1.0, RangeState.NO_ECHO)
+    assert fuse_range(quiet, 0.5, 0.02, 0.95, max_camera_age_s=0.1).range_m == 0.5
+    assert fuse_range(quiet, 0.5, 0.02, 0.5, max_camera_age_s=0.1).state is RangeState.NO_ECHO
+
+
+# -- motion ---------------------------------------------------------------------------------
+
+
+def test_floor_homography_carries_floor_points_with_the_motion():
+    motion = PlanarMotion.from_speeds(0.25, 0.5, 0.2)
+    h = floor_homography(GROUND, motion)
+    # a floor point fixed in the world, seen from the current pose, was where in the previous frame?
+    x_cur, y_cur = 0.6, 0.1
+    c, s = math.cos(motion.dtheta_rad), math.sin(motion.dtheta_rad)
+    x_prev = motion.dx_m + c * x_cur - s * y_cur
+    y_prev = motion.dy_m + s * x_cur + c * y_cur
+    u, v = floor_pixel(x_cur, y_cur)
+    up, vp, w = h @ np.array([u, v, 1.0])
+    assert (up / w, vp / w) == pytest.approx(floor_pixel(x_prev, y_prev), abs=1e-6)
+
+
+def test_odometry_integrates_lagged_commands():
+    odo = Odometry(lag_s=0.0)
+    odo.advance(0.0, 0.2, 0.0)
+    odo.advance(1.0, 0.2, 0.0)
+    odo.advance(2.0, 0.0, 0.0)
+    motion = odo.motion_between(0.0, 2.0)
+    assert motion is not None and motion.dx_m == pytest.approx(0.4, abs=1e-9)
+    lagged = Odometry(lag_s=0.5)
+    lagged.advance(0.0, 0.2, 0.0)
+    lagged.advance(1.0, 0.2, 0.0)
+    assert lagged.motion_between(0.0, 1.0).dx_m < 0.2 * 0.7  # still catching up
+    assert odo.moving_between(0.5, 1.5, speed_m_s=0.01)
+    assert not odo.moving_between(2.5, 3.0, speed_m_s=0.01)
+    assert lagged.speed_at(1.0)[0] == pytest.approx(0.2 * (1 - math.exp(-2)))
+
+
+# -- the detector ---------------------------------------------------------------------------
+
+
+def textured_floor(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = cv2.GaussianBlur(rng.uniform(60, 160, (240, 320)).astype(np.float32), (0, 0), 2.0)
+    return np.ascontiguousarray(base)
+
+
+def noisy(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return np.ascontiguousarray((img + rng.normal(0, 2.0, img.shape)).astype(np.float32))
+
+
+def test_still_robot_finds_an_obstacle_that_appears_and_measures_its_distance():
+    cfg = DetectConfig(background_frames=10)
+    detector = ObstacleDetector(cfg, GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    rng = np.random.default_rng(1)
+    floor = textured_floor()
+    for k in range(10):
+        assert detector.process(k / 30, noisy(floor, rng), None).mode in ("warming", "static")
+    x_m = 0.6
+    u0, v_base = floor_pixel(x_m, 0.12)
+    u1, _ = floor_pixel(x_m, -0.12)
+    scene = floor.copy()
+    scene[int(v_base) - 40 : int(v_base) + 1, int(u0) : int(u1)] = 230.0  # a bright box on the floor
+    results = [detector.process((10 + k) / 30, noisy(scene, rng), None) for k in range(3)]
+    last = results[-1]
+    assert last.mode == "static" and len(last.items) == 1
+    floor_point = last.items[0].floor
+    assert floor_point is not None
+    assert floor_point.distance_m == pytest.approx(x_m - 0.09, abs=0.03)
+    assert floor_point.width_m == pytest.approx(0.24, abs=0.04)
+    assert last.ahead_m == pytest.approx(x_m - 0.09, abs=0.03)
+    assert last.ahead_frames >= 2
+    assert not results[0].items  # one frame is not enough: a group must persist
+
+
+def test_still_robot_sees_nothing_in_noise_and_a_moving_robot_nothing_on_a_flat_floor():
+    cfg = DetectConfig(background_frames=10)
+    detector = ObstacleDetector(cfg, GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    rng = np.random.default_rng(2)
+    floor = textured_floor(3)
+    for k in range(20):
+        out = detector.process(k / 30, noisy(floor, rng), None)
+    assert out.mode == "static" and not out.items and not out.changed.any()
+    # the same floor seen from a robot moving 1 cm a frame: warp by the floor homography
+    detector.reset()
+    motion = PlanarMotion(0.01, 0.0, 0.0)
+    h = floor_homography(GROUND, motion)
+    frame = floor
+    changed_blocks = 0
+    for k in range(10):
+        out = detector.process(k / 30, noisy(frame, rng), motion)
+        changed_blocks += int(out.changed.sum())
+        # the next frame: what the floor looks like after moving on (inverse warp)
+        frame = np.ascontiguousarray(cv2.warpPerspective(
+            frame, h, (320, 240), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
+        ))
+    assert changed_blocks <= 10  # a few border blocks at most, no flood
+
+
+def test_ghost_of_an_object_that_left_is_absorbed():
+    cfg = DetectConfig(background_frames=10, absorb_frames=15)
+    detector = ChangeDetector(cfg, (240, 320))
+    rng = np.random.default_rng(4)
+    floor = textured_floor(5)
+    with_box = floor.copy()
+    with_box[100:160, 120:200] = 230.0
+    for _ in range(10):
+        detector.static(noisy(with_box, rng))  # the box is in the background
+    counts = [int(detector.static(noisy(floor, rng))[0].sum()) for _ in range(25)]
+    assert counts[0] > 0  # its ghost shows first
+    assert counts[-1] == 0  # and is absorbed once it stayed still
+
+
+def test_bad_frame_for_the_detector_is_refused():
+    detector = ObstacleDetector(DetectConfig(), GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    with pytest.raises(ValueError, match=r"frame must be \(240, 320\) float32; got \(240, 320\) uint8"):
+        detector.process(0.0, np.zeros((240, 320), np.uint8), None)
+    with pytest.raises(ValueError, match="multiple of 8"):
+        ChangeDetector(DetectConfig(), (241, 320))
+
+
+# -- CDnet layout ---------------------------------------------------------------------------
+
+
+def make_cdnet(root: Path, frames: int = 70) -> Path:
+    (root / "input").mkdir(parents=True)
+    (root / "groundtruth").mkdir()
+    rng = np.random.default_rng(0)
+    floor = textured_floor(6).astype(np.uint8)
+    for k in range(1, frames + 1):
+        image = np.clip(floor.astype(np.float32) + rng.normal(0, 2, floor.shape), 0, 255).astype(np.uint8)
+        gt = np.zeros(floor.shape, np.uint8)
+        if k > 40:
+            x = 20 + 6 * (k - 40)
+            image[80:140, x : x + 50] = 240
+            gt[80:140, x : x + 50] = 255
+        cv2.imwrite(str(root / "input" / f"in{k:06d}.png"), cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
+        cv2.imwrite(str(root / "groundtruth" / f"gt{k:06d}.png"), gt)
+    cv2.imwrite(str(root / "ROI.bmp"), np.full(floor.shape, 255, np.uint8))
+    (root / "temporalROI.txt").write_text(f"41 {frames}\n")
+    return root
+
+
+def test_cdnet_scoring_finds_a_moving_square(tmp_path):
+    root = make_cdnet(tmp_path / "set")
+    result = evaluate_cdnet(root, methods=("dctdwt", "mog2"))
+    ours = result["methods"]["dctdwt"]
+    assert ours["f"] > 0.8 and ours["ms_per_frame"] > 0
+    assert result["scored_frames"] == "41..70"
+
+
+def test_cdnet_score_ignores_unknown_and_outside_and_counts_shadow_as_background():
+    gt = np.array([[255, 50, 85, 170, 0]], np.uint8)
+    score = Score()
+    score.add(np.array([[1, 1, 1, 1, 0]], bool), gt, np.ones_like(gt, bool))
+    assert (score.tp, score.fp, score.fn, score.tn) == (1, 1, 0, 1)
+
+
+@pytest.mark.parametrize(
+    ("breakage", "message"),
+    [
+        ("no_input", "input: missing"),
+        ("no_temporal", "temporalROI.txt: missing"),
+        ("bad_temporal", "temporalROI.txt: expected two frame numbers"),
+        ("roi_size", "ROI.bmp: ROI is 160x120; the frames are 320x240"),
+        ("gt_size", "gt000045.png: ground truth is 160x120; the frames are 320x240"),
+        ("gt_missing", "gt000050.png: missing or unreadable ground truth for frame 50"),
+    ],
+)
+def test_malformed_cdnet_folders_name_the_file(tmp_path, breakage, message, capsys):
+    root = make_cdnet(tmp_path / "set", frames=50)
+    if breakage == "no_input":
+        for f in (root / "input").iterdir():
+            f.unlink()
+        (root / "input").rmdir()
+    elif breakage == "no_temporal":
+        (root / "temporalROI.txt").unlink()
+    elif breakage == "bad_temporal":
+        (root / "temporalROI.txt").write_text("first last")
+    elif breakage == "roi_size":
+        cv2.imwrite(str(root / "ROI.bmp"), np.full((120, 160), 255, np.uint8))
+    elif breakage == "gt_size":
+        cv2.imwrite(str(root / "groundtruth" / "gt000045.png"), np.zeros((120, 160), np.uint8))
+    elif breakage == "gt_missing":
+        (root / "groundtruth" / "gt000050.png").unlink()
+    with pytest.raises(DatasetError, match=message):
+        evaluate_cdnet(root, methods=("mog2",))
+    assert main(["eval", "detection", "--dataset", str(root), "--method", "mog2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("robot: error: ") and "\n" not in err
+
+
+def test_not_a_folder_is_a_usage_error(tmp_path):
+    with pytest.raises(DatasetError, match="not a folder"):
+        load_cdnet(tmp_path / "missing")
