@@ -113,6 +113,9 @@ class DetectConfig:
     #: a block that differs from the background but stays still this many frames joins it
     #: (a stopped object, or the ghost of one that left); 0 never absorbs
     absorb_frames: int = field(default=30, metadata=_num(0, 100000))
+    #: a changed group whose outline is this much weaker now than in the background is the
+    #: ghost of something that left, and joins the background at once; 0 turns it off
+    ghost_ratio: float = field(default=0.5, metadata=_num(0.0, 1.0))
     #: "still": the block's mean frame-to-frame difference is below this (grey levels)
     still_threshold: float = field(default=3.0, metadata=_num(0.0, 255.0))
     #: the background's block features are refreshed 1/this of the rows per frame

@@ -111,6 +111,7 @@ def evaluate_world(world: str, *, duration_s: float = 40.0, seed: int = 0) -> di
     roi = np.zeros(detector.shape, np.uint8)
     roi[first_row * 8 :] = 255
     tp = fp = fn = 0
+    by_mode: dict[str, list[int]] = {}
     modes: dict[str, int] = {}
     ours = _Points()
     baselines = {name: _Points() for name in BASELINES}
@@ -129,9 +130,15 @@ def evaluate_world(world: str, *, duration_s: float = 40.0, seed: int = 0) -> di
         detected = _block_fraction(obstacles.mask > 0) >= 0.5
         scored = ~wall
         scored[:first_row] = False
-        tp += int(np.count_nonzero(detected & truth & scored))
-        fp += int(np.count_nonzero(detected & ~truth & scored))
-        fn += int(np.count_nonzero(~detected & truth & scored))
+        counts = (
+            int(np.count_nonzero(detected & truth & scored)),
+            int(np.count_nonzero(detected & ~truth & scored)),
+            int(np.count_nonzero(~detected & truth & scored)),
+        )
+        tp, fp, fn = tp + counts[0], fp + counts[1], fn + counts[2]
+        acc = by_mode.setdefault(obstacles.mode, [0, 0, 0])
+        for i, n in enumerate(counts):
+            acc[i] += n
         rows, cols = np.nonzero(detected & scored)
         ours.add(np.stack([cols * 8 + 4, rows * 8 + 4], axis=1).astype(np.float32), labels, prev_gray, gray)
         for name, points in baselines.items():
@@ -152,6 +159,11 @@ def evaluate_world(world: str, *, duration_s: float = 40.0, seed: int = 0) -> di
             "recall": round(recall, 4),
             "f": round(2 * precision * recall / (precision + recall), 4) if precision + recall else 0.0,
             "tp": tp, "fp": fp, "fn": fn,
+        },
+        "blocks_by_mode": {
+            mode: {"precision": round(a / (a + b), 4) if a + b else None, "recall": round(a / (a + c), 4) if a + c else None,
+                   "tp": a, "fp": b, "fn": c}
+            for mode, (a, b, c) in by_mode.items()
         },
         "table2": table,
     }

@@ -37,6 +37,11 @@ from robot.perception.motion import PlanarMotion, floor_homography
 from robot.perception.ranging import FloorObstacle, obstacle_on_floor
 
 _OPEN = np.ones((3, 3), np.uint8)
+_RING = np.ones((5, 5), np.uint8)
+#: a group must have been still this many frames before the ghost test looks at it
+GHOST_STILL_FRAMES = 1
+#: ... and hold at least this many blocks
+GHOST_MIN_BLOCKS = 6
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -161,26 +166,65 @@ class ChangeDetector:
             self._refresh_row = (self._refresh_row + n) % self.grid[0]
         previous = self._previous_static
         self._previous_static = gray
+        if previous is not None:
+            still = self.ops.block_abs_diff(gray, previous) < self.cfg.still_threshold
+            self._still = np.where(still, self._still + 1, 0).astype(np.int32)
         changed, mask = self._detect(gray, self.reference, self.background, first_row)
+        if self.cfg.ghost_ratio > 0 and changed.any():
+            self._drop_ghosts(gray, changed, mask)
         self.ops.background_update(self.background, gray, mask, self.cfg.alpha, self.cfg.alpha_masked)
         if previous is not None and self.cfg.absorb_frames > 0:
-            self._absorb(gray, previous, changed)
+            self._absorb(gray, changed)
         return changed, mask
 
-    def _absorb(self, gray: np.ndarray, previous: np.ndarray, changed: np.ndarray) -> None:
+    def _drop_ghosts(self, gray: np.ndarray, changed: np.ndarray, mask: np.ndarray) -> None:
+        """Absorb at once the groups of changed blocks that are *ghosts*: something that stood
+        there while the background was built has left. What a ghost uncovers looks like the
+        floor around it, what an object that arrived covers does not: a group whose blocks
+        now look like the unchanged blocks around it (block mean and the DCT/DWT features),
+        much more than the background there did (``ghost_ratio``), joins the background."""
+        assert self.background is not None and self.reference is not None
+        n, labels, stats, _c = cv2.connectedComponentsWithStats(changed.astype(np.uint8), connectivity=8)
+        if n <= 1:
+            return
+        bh, bw = self.grid
+        cur = bg = None
+        for g in range(1, n):
+            # what something standing in front of the camera leaves behind is large
+            if stats[g, cv2.CC_STAT_AREA] < GHOST_MIN_BLOCKS:
+                continue
+            blocks = labels == g
+            # a ghost does not move: only groups that have been still a few frames are checked
+            if np.count_nonzero(self._still[blocks] >= GHOST_STILL_FRAMES) * 2 < np.count_nonzero(blocks):
+                continue
+            ring = (cv2.dilate(blocks.astype(np.uint8), _RING) > 0) & ~changed
+            if np.count_nonzero(ring) < 3:
+                continue
+            if cur is None or bg is None:
+                cur = _block_signature(self.ops, gray, bh, bw)
+                bg = _block_signature(self.ops, self.background, bh, bw)
+            around = cur[ring].mean(axis=0)
+            now = np.linalg.norm(cur[blocks].mean(axis=0) - around)
+            before = np.linalg.norm(bg[blocks].mean(axis=0) - around)
+            if now < self.cfg.ghost_ratio * before:
+                cover = np.kron(blocks, np.ones((8, 8), bool))
+                self.background[cover] = gray[cover]
+                changed[blocks] = False
+                mask[cover] = 0
+                rows = np.flatnonzero(blocks.any(axis=1))
+                self.reference.refresh_rows(self.background, int(rows[0]), int(rows[-1] - rows[0] + 1))
+
+    def _absorb(self, gray: np.ndarray, changed: np.ndarray) -> None:
         """A block that differs from the background but has not changed between frames for
-        ``absorb_frames`` frames joins the background: an object that stopped, or the ghost an
-        object leaves where it stood while the background was built."""
-        still = self.ops.block_abs_diff(gray, previous) < self.cfg.still_threshold
-        self._still = np.where(still, self._still + 1, 0).astype(np.int32)
+        ``absorb_frames`` frames joins the background: an object that stopped, or a ghost the
+        outline test missed."""
         ripe = changed & (self._still >= self.cfg.absorb_frames)
         if ripe.any():
-            assert self.background is not None
+            assert self.background is not None and self.reference is not None
             block = np.kron(ripe, np.ones((8, 8), bool))
             self.background[block] = gray[block]
             self._still[ripe] = 0
             rows = np.flatnonzero(ripe.any(axis=1))
-            assert self.reference is not None
             self.reference.refresh_rows(self.background, int(rows[0]), int(rows[-1] - rows[0] + 1))
 
     def moving(self, gray: np.ndarray, homography: np.ndarray, *, first_row: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
@@ -303,3 +347,10 @@ class ObstacleDetector:
                 best = f
         return (best.distance_m, best.sigma_m) if best is not None else (None, 0.0)
 
+
+
+
+def _block_signature(ops: Any, x: np.ndarray, bh: int, bw: int) -> np.ndarray:
+    """Per block: its mean grey level and its seven DCT/DWT band features, (BH, BW, 8)."""
+    means = cv2.resize(x, (bw, bh), interpolation=cv2.INTER_AREA)
+    return np.concatenate([means[..., None], ops.block_features(x, "robust").ev], axis=-1)
