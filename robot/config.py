@@ -186,6 +186,38 @@ class DriversConfig:
 
 
 @dataclass(frozen=True)
+class ServiceConfig:
+    """The service on the robot (``robot run``), its socket, its run folders and recordings."""
+
+    #: the control socket ``robot drive`` talks to (mode 0660, group ``socket_group``)
+    socket_path: str = "/run/robot/robot.sock"
+    socket_group: str = "robot"
+    #: held (flock) by whichever process owns the hardware
+    lock_path: str = "/run/robot/hardware.lock"
+    #: run folders go here, one per drive
+    runs_dir: str = "/var/lib/robot/runs"
+    #: keep at most this many run folders and this many megabytes of them (oldest go first)
+    keep_runs: int = field(default=50, metadata=_num(1, 100000))
+    keep_mb: float = field(default=2000.0, metadata=_num(10.0, 1e7, unit="MB"))
+    #: stop recording (never driving) when the disk has less than this free
+    min_free_mb: float = field(default=200.0, metadata=_num(0.0, 1e6, unit="MB"))
+    #: MCAP: close a chunk at least this often, start a new file beyond this size
+    flush_s: float = field(default=1.0, metadata=_num(0.1, 60.0, unit="s"))
+    max_file_mb: float = field(default=64.0, metadata=_num(1.0, 100000.0, unit="MB"))
+    #: record every n-th camera frame (JPEG)
+    frame_every: int = field(default=3, metadata=_num(1, 1000))
+    jpeg_quality: int = field(default=80, metadata=_num(10, 100))
+    #: bounds of a drive request
+    max_drive_s: float = field(default=600.0, metadata=_num(1.0, 86400.0, unit="s"))
+    #: the operator's dead-man: no key for this long stops tele-operation
+    deadman_s: float = field(default=0.3, metadata=_num(0.05, 2.0, unit="s"))
+    #: start a drive of this many seconds on boot (0: hold until one is requested)
+    mission_s: float = field(default=0.0, metadata=_num(0.0, 86400.0, unit="s"))
+    #: with [drivers] = "sim": the world the simulated twins share
+    sim_world: str = "office"
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -194,6 +226,7 @@ class Config:
     detect: DetectConfig = field(default_factory=DetectConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     drivers: DriversConfig = field(default_factory=DriversConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
 
     def replace(self, section: str, **changes: Any) -> Config:
         return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
