@@ -78,6 +78,13 @@ def build_parser() -> argparse.ArgumentParser:
     tasks.add_argument("--seed", type=int, default=0)
     tasks.add_argument("--write", type=Path, default=None, help="write the cost model TOML here")
     tasks.add_argument("--json", action="store_true")
+
+    import importlib
+
+    from robot.commands import MODULES
+
+    for name in MODULES:
+        importlib.import_module(f"robot.commands.{name}").register(sub)
     return parser
 
 
@@ -209,6 +216,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_bench(args)
         if args.command == "eval":
             return _cmd_eval(args)
+        if hasattr(args, "func"):
+            return int(args.func(args))
         raise UsageError(f"unknown command {args.command!r}")
     except UsageError as exc:
         if debug:

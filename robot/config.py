@@ -14,6 +14,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -166,6 +167,13 @@ class RobotConfig:
     #: per-side gain trims (1 = no trim)
     trim_left: float = field(default=1.0, metadata=_num(0.5, 1.5))
     trim_right: float = field(default=1.0, metadata=_num(0.5, 1.5))
+    #: camera intrinsics JSON written by ``robot calibrate camera`` (empty: ideal camera from
+    #: the fields of view); scaled to ``camera_width_px`` x ``camera_height_px`` when it was
+    #: calibrated at another resolution
+    intrinsics_file: str = ""
+    #: sonar calibration (``robot calibrate sonar``): distance = scale * raw + offset
+    sonar_scale: float = field(default=1.0, metadata=_num(0.5, 1.5))
+    sonar_offset_m: float = field(default=0.0, metadata=_num(-0.5, 0.5, unit="m"))
 
 
 @dataclass(frozen=True)
@@ -235,23 +243,33 @@ class Config:
 # -- loading ----------------------------------------------------------------------------------
 
 
-def load_config(path: str | Path | None = None, *, overrides: dict[str, Any] | None = None) -> Config:
-    """Load ``path`` (TOML) over the defaults; ``None`` gives the defaults."""
+def load_config(
+    path: str | Path | Sequence[str | Path] | None = None, *, overrides: dict[str, Any] | None = None
+) -> Config:
+    """Load ``path`` (TOML) over the defaults; ``None`` gives the defaults.
+
+    A list of paths is layered in order: a later file overrides the keys it names (the robot's
+    config, then the calibration file ``robot calibrate`` writes). Every file is checked on its
+    own, so an error names the file that holds the bad key."""
+    paths: list[str | Path] = [] if path is None else [path] if isinstance(path, str | Path) else list(path)
     data: dict[str, Any] = {}
     source = "<defaults>"
-    if path is not None:
-        source = str(path)
+    for one in paths:
+        source = str(one)
         try:
-            data = tomllib.loads(Path(path).read_text())
+            layer = tomllib.loads(Path(one).read_text())
         except FileNotFoundError:
             raise ConfigError(f"{source}: config file not found") from None
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"{source}: cannot read config: {exc}") from None
+        _build(Config, layer, source, "")  # names the file holding a bad key
+        for section, table in layer.items():
+            data.setdefault(section, {}).update(table)
     if overrides:
         for dotted, value in overrides.items():
             section, _, key = dotted.partition(".")
             data.setdefault(section, {})[key] = value
-    return _build(Config, data, source, "")
+    return _build(Config, data, source if len(paths) <= 1 else ", ".join(map(str, paths)), "")
 
 
 def _did_you_mean(name: str, allowed: list[str]) -> str:
@@ -338,8 +356,9 @@ def describe_markdown() -> str:
     lines = [
         "# Configuration",
         "",
-        "The firmware reads one TOML file (`robot sim --config FILE`); every key is optional and",
-        "overrides the default below. Unknown keys and bad values are errors that name the file,",
+        "The firmware reads TOML files (`--config FILE`, repeatable: later files override earlier",
+        "ones, e.g. the robot's config then the calibration `robot calibrate` writes); every key is",
+        "optional and overrides the default below. Unknown keys and bad values are errors that name the file,",
         "the key, the value and what is allowed. This page is generated from `robot/config.py`",
         "(`python -c 'import robot.config as c; print(c.describe_markdown())'`); a test keeps it",
         "in step.",
