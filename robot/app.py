@@ -40,8 +40,19 @@ FEEDS_SELECTOR = ("camera", "sonar", "path", "detect")
 
 
 def ground_plane(cfg: Config) -> GroundPlane:
+    """The floor geometry of the configured camera: the calibrated intrinsics of
+    ``[robot] intrinsics_file`` scaled to the stream's size when it is set (errors name the
+    file), else an ideal camera from the fields of view."""
+    from robot.errors import ConfigError
+
     r = cfg.robot
-    camera = PinholeCamera.from_fov(r.camera_width_px, r.camera_height_px, r.camera_hfov_deg, r.camera_vfov_deg)
+    if r.intrinsics_file:
+        try:
+            camera = PinholeCamera.from_file(r.intrinsics_file, r.camera_width_px, r.camera_height_px)
+        except ConfigError as exc:
+            raise ConfigError(f"`[robot] intrinsics_file`: {exc}") from None
+    else:
+        camera = PinholeCamera.from_fov(r.camera_width_px, r.camera_height_px, r.camera_hfov_deg, r.camera_vfov_deg)
     return GroundPlane(camera, r.camera_height_m, r.camera_pitch_deg, r.camera_x_m)
 
 
@@ -78,7 +89,14 @@ class Firmware:
         self.odometry = Odometry(lag_s=cfg.robot.motor_lag_s)
         self._last_detect: tuple[int, float] | None = None
         self.motor_link_ok = True
+        #: False holds the motors at zero whatever is proposed (the service between drives)
         self.motors_enabled = True
+        #: follow the tape (True) or take only the operator's commands (tele-operation)
+        self.autonomous = True
+        #: the operator's latest command (tele-operation); the service expires it (dead-man)
+        self.operator: Command | None = None
+        #: forward speed limit of the current drive, m/s (``None``: the config's cruise speed)
+        self.speed_limit_m_s: float | None = None
         self.stop_events: list[tuple[float, str]] = []
         self._stopped_reason: str | None = None
         self._last_frame_seq = -1
@@ -109,6 +127,7 @@ class Firmware:
         self._last_frame_seq = frame.seq
         self.board.frame = frame
         tick.input_age("frame", now - frame.t)
+        self.recorder.write("frame", frame.t, frame)
 
     async def _sonar_step(self, tick: Tick) -> None:
         try:
@@ -191,6 +210,7 @@ class Firmware:
         self.board.fused = fuse_range(
             reading, camera_m, sigma, camera_t, max_camera_age_s=self.safety.frame_stale_s
         )
+        self.recorder.write("fused", self.board.fused.t, self.board.fused)
 
     async def _control_step(self, tick: Tick) -> None:
         now = self.runtime.now()
@@ -200,10 +220,19 @@ class Firmware:
         self._last_control_t = now
         verdict = self.safety.check(now, board, self._feeding_health(), self.motor_link_ok)
         board.verdict = verdict
-        path_command = self.tracker.propose(now, board.path)
-        command = self.arbiter.decide(now, verdict, path=path_command)
+        self.recorder.write("verdict", now, verdict)
+        path_command = self.tracker.propose(now, board.path) if self.autonomous else None
+        command = self.arbiter.decide(now, verdict, path=path_command, operator=self.operator)
+        if not self.autonomous and self.operator is None and command.source != "safety":
+            command = Command(now, 0.0, 0.0, "idle", "no_operator")
         if not self.motors_enabled and not command.is_stop:
             command = Command(now, 0.0, 0.0, "idle", "held")
+        limit = self.speed_limit_m_s
+        if limit is not None and abs(command.linear_m_s) > limit:
+            scale = limit / abs(command.linear_m_s)
+            command = Command(
+                now, command.linear_m_s * scale, command.angular_rad_s * scale, command.source, command.reason, command.input_t
+            )
         for name in ("range", "frame", "path"):
             value = getattr(board, name)
             if value is not None:
@@ -252,11 +281,24 @@ class Firmware:
         if not self.motors.link_ok:
             self.motor_link_ok = False
         board.wheels = wheels
+        self.recorder.write("wheels", wheels.t, wheels)
 
     def _emergency_stop(self, now: float, reason: str) -> None:
         command = Command(now, 0.0, 0.0, "safety", reason)
         self.arbiter.decide(now, SafetyVerdict(now, (reason,)))
         self._apply(command)
+
+    def hold(self, reason: str) -> None:
+        """Hold the motors at zero from now on (until ``motors_enabled`` is set again)."""
+        self.motors_enabled = False
+        if self.runtime.started:
+            self._apply(Command(self.runtime.now(), 0.0, 0.0, "idle", reason))
+
+    def operator_stop(self, reason: str) -> None:
+        """Drop the operator's command and stop now (dead-man release, space bar, lost client)."""
+        self.operator = None
+        if self.runtime.started and self.board.wheels is not None and not self.board.wheels.is_stop:
+            self._apply(Command(self.runtime.now(), 0.0, 0.0, "operator", reason))
 
     def stop_motors(self) -> None:
         """Command zero on the motors; safe to call at any time, from any exit path."""

@@ -86,8 +86,18 @@ class PathTracker:
         return None
 
 
+#: safety reasons that are about the space ahead only: an operator may still back away or
+#: turn on the spot (slowly) while they hold; every other reason stops everything
+AHEAD_ONLY_REASONS = frozenset({"obstacle", "no_echo"})
+
+
 class Arbiter:
-    """Fixed priority: safety > evasion > path > plan; nothing proposed means stop."""
+    """Fixed priority: safety > operator > evasion > path > plan; nothing proposed means stop.
+
+    An operator's command (tele-operation) outranks the autonomous behaviours but never safety.
+    While the only stop reasons are about the space ahead (:data:`AHEAD_ONLY_REASONS`), an
+    operator command that does not go forward passes, capped at ``slow_m_s`` backwards, so a
+    robot stopped in front of a wall can be backed out of it."""
 
     def __init__(self, cfg: ControlConfig) -> None:
         self.cfg = cfg
@@ -102,9 +112,14 @@ class Arbiter:
         evasion: Command | None = None,
         path: Command | None = None,
         plan: Command | None = None,
+        operator: Command | None = None,
     ) -> Command:
         if verdict.stop:
             command = Command(now, 0.0, 0.0, "safety", verdict.reasons[0])
+            if operator is not None and operator.linear_m_s <= 0.0 and set(verdict.reasons) <= AHEAD_ONLY_REASONS:
+                command = self._backing(now, operator)
+        elif operator is not None:
+            command = self._backing(now, operator) if operator.linear_m_s < 0.0 else self._limit(now, operator, verdict)
         else:
             chosen = evasion or path or plan
             if chosen is None:
@@ -114,6 +129,13 @@ class Arbiter:
         self._linear = command.linear_m_s
         self._t = now
         return command
+
+    def _backing(self, now: float, command: Command) -> Command:
+        """An operator's reverse or turn-on-the-spot command, capped at ``slow_m_s`` backwards
+        (the sonar looks forward only: backing up is blind) and the angular limit."""
+        v = max(command.linear_m_s, -self.cfg.slow_m_s)
+        w = min(max(command.angular_rad_s, -self.cfg.max_angular_rad_s), self.cfg.max_angular_rad_s)
+        return Command(now, v, w, command.source, command.reason, command.input_t)
 
     def _limit(self, now: float, command: Command, verdict: SafetyVerdict) -> Command:
         """Cap the forward speed by the free space ahead and the acceleration limit."""

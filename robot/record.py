@@ -18,11 +18,16 @@ class Recorder(Protocol):
 
 
 class MemoryRecorder:
-    def __init__(self) -> None:
+    """Keeps every value of every channel except those in ``skip`` (by default the camera
+    frames, which would take 230 kB each)."""
+
+    def __init__(self, skip: frozenset[str] = frozenset({"frame"})) -> None:
         self.channels: dict[str, list[tuple[float, Any]]] = defaultdict(list)
+        self.skip = skip
 
     def write(self, channel: str, t: float, value: Any) -> None:
-        self.channels[channel].append((t, value))
+        if channel not in self.skip:
+            self.channels[channel].append((t, value))
 
     def get(self, channel: str) -> list[tuple[float, Any]]:
         return self.channels.get(channel, [])

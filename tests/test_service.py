@@ -1,0 +1,515 @@
+"""The service: requests, the hardware lock, sd_notify, sessions over the socket, the dead-man.
+
+The service runs here with the simulated drivers on the loop's real clock (a MuJoCo world
+tied to monotonic time), in a thread of the test process (``run_service`` with
+``signals=False``) or as a ``robot run`` subprocess.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from robot.config import Config, load_config
+from robot.hardware import HardwareBusy, hardware_lock
+from robot.notify import Notifier, watchdog_period_s
+from robot.record import MemoryRecorder
+from robot.service import (
+    RequestError,
+    RunOptions,
+    format_status_line,
+    run_service,
+    validate_command,
+    validate_request,
+)
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def service_config(tmp_path: Path, **service: object) -> Config:
+    cfg = load_config(None)
+    cfg = cfg.replace("drivers", camera="sim", sonar="sim", motors="sim")
+    return cfg.replace(
+        "service",
+        socket_path=str(tmp_path / "robot.sock"),
+        lock_path=str(tmp_path / "hardware.lock"),
+        runs_dir=str(tmp_path / "runs"),
+        **service,
+    )
+
+
+def write_config(tmp_path: Path, **service: object) -> Path:
+    lines = ['[drivers]\ncamera = "sim"\nsonar = "sim"\nmotors = "sim"\n', "[service]"]
+    values = {
+        "socket_path": str(tmp_path / "robot.sock"),
+        "lock_path": str(tmp_path / "hardware.lock"),
+        "runs_dir": str(tmp_path / "runs"),
+        **service,
+    }
+    lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path = tmp_path / "robot.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# -- requests ---------------------------------------------------------------------------------
+
+
+def test_requests_are_validated_against_the_config_bounds() -> None:
+    cfg = Config()
+    request = validate_request({"op": "drive", "duration_s": 30, "speed_m_s": 0.2}, cfg, client="me")
+    assert (request.kind, request.duration_s, request.goal, request.speed_m_s, request.client) == (
+        "drive", 30.0, "tape", 0.2, "me"
+    )
+    cases = {
+        "duration_s": ({"op": "drive", "duration_s": 1e6}, "[0.5, 600]"),
+        "negative": ({"op": "drive", "duration_s": -1}, "`duration_s`"),
+        "nan": ({"op": "drive", "duration_s": float("nan")}, "`duration_s`"),
+        "bool": ({"op": "drive", "duration_s": True}, "`duration_s`"),
+        "text": ({"op": "drive", "duration_s": "30"}, "`duration_s`"),
+        "speed": ({"op": "drive", "speed_m_s": 2.0}, "`speed_m_s` must be a number in [0.01, 0.25]"),
+        "goal": ({"op": "drive", "goal": "kitchen"}, "`goal` must be one of tape; got 'kitchen'"),
+        "unknown": ({"op": "drive", "durration_s": 3}, "unknown key 'durration_s'"),
+        "teleop goal": ({"op": "teleop", "goal": "tape"}, "unknown key 'goal'"),
+        "op": ({"op": "fly"}, "`op` must be 'drive' or 'teleop'"),
+    }
+    for name, (msg, expected) in cases.items():
+        with pytest.raises(RequestError, match=None) as info:
+            validate_request(msg, cfg)
+        assert expected in str(info.value), (name, str(info.value))
+    assert validate_command({"op": "cmd", "linear_m_s": -0.1, "angular_rad_s": 1.0}, cfg) == (-0.1, 1.0)
+    for msg in ({"linear_m_s": -0.5}, {"angular_rad_s": 99}, {"linear_m_s": 0.1, "speed": 1}):
+        with pytest.raises(RequestError):
+            validate_command(msg, cfg)
+
+
+def test_status_line_shows_mode_speed_range_room_rates_and_overruns() -> None:
+    line = format_status_line(
+        {
+            "mode": "drive",
+            "command": {"source": "path", "reason": "follow"},
+            "speed_m_s": 0.21,
+            "range_m": 1.234,
+            "room": None,
+            "safety": [],
+            "tasks": {"camera": {"hz": 30.0}, "sonar": {"hz": 15.9}, "path": {"hz": None}},
+            "overruns": 2,
+            "session": {"left_s": 12.4},
+        },
+        width=400,
+    )
+    for part in ("drive", "path:follow", "+0.21 m/s", "1.23 m", "room -", "camera:30", "sonar:16", "path:-", "overruns 2", "left 12 s"):
+        assert part in line, (part, line)
+
+
+# -- the hardware lock ------------------------------------------------------------------------
+
+
+def test_a_second_holder_of_the_hardware_is_refused_with_the_holder_named(tmp_path: Path) -> None:
+    path = tmp_path / "run" / "hardware.lock"
+    with hardware_lock(path, "robot run (service)"):
+        info = json.loads(path.read_text())
+        assert info["pid"] == os.getpid() and info["purpose"] == "robot run (service)"
+        with pytest.raises(HardwareBusy, match=rf"in use by robot run \(service\) \(pid {os.getpid()}, user "):
+            with hardware_lock(path, "robot drive (standalone)"):
+                pass
+    with hardware_lock(path, "robot calibrate motors"):  # released on exit: free again
+        assert "calibrate" in path.read_text()
+
+
+def test_an_unwritable_lock_path_names_the_path_and_the_key(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(Exception, match=r"cannot open the hardware lock .*file/lock.*`\[service\] lock_path`"):
+        with hardware_lock(blocker / "lock", "x"):
+            pass
+
+
+# -- sd_notify --------------------------------------------------------------------------------
+
+
+def _bind_notify_socket(address: str | bytes) -> socket.socket:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(address)
+    sock.settimeout(5)
+    return sock
+
+
+def test_notifier_sends_to_a_path_and_to_an_abstract_socket(tmp_path: Path) -> None:
+    path = str(tmp_path / "notify.sock")
+    with contextlib.closing(_bind_notify_socket(path)) as server:
+        n = Notifier(address=path)
+        assert n.ready(status="holding") and n.watchdog() and n.stopping()
+        assert [server.recv(4096) for _ in range(3)] == [b"READY=1\nSTATUS=holding", b"WATCHDOG=1", b"STOPPING=1"]
+        n.close()
+    name = f"robot-test-{os.getpid()}"
+    with contextlib.closing(_bind_notify_socket(b"\0" + name.encode())) as server:
+        n = Notifier(address="@" + name)
+        assert n.watchdog()
+        assert server.recv(4096) == b"WATCHDOG=1"
+        n.close()
+    silent = Notifier(address="")
+    assert not silent.enabled and silent.ready() is False
+
+
+def test_notifier_reports_a_send_failure_instead_of_swallowing_it(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    n = Notifier(address=str(tmp_path / "nobody-listens.sock"))
+    assert n.watchdog() is False
+    assert "sd_notify" in caplog.text
+
+
+def test_watchdog_period_comes_from_systemd_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("WATCHDOG_USEC", "2000000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    assert watchdog_period_s() == 2.0
+    monkeypatch.setenv("WATCHDOG_PID", "1")  # meant for another process
+    assert watchdog_period_s() is None
+
+
+def test_a_watchdog_rate_too_slow_for_systemd_is_refused_before_touching_hardware(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("WATCHDOG_USEC", "1000000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    cfg = service_config(tmp_path).replace("loop", watchdog_hz=1.0)
+    with pytest.raises(Exception, match=r"`\[loop\] watchdog_hz` = 1 .*WatchdogSec is 1 s"):
+        run_service(RunOptions(cfg, signals=False))
+    assert not (tmp_path / "hardware.lock").exists()
+
+
+# -- the service in a thread of this process --------------------------------------------------
+
+
+class ThreadService:
+    """``run_service`` on a thread, with the sim drivers, memory recordings and no plots."""
+
+    def __init__(self, cfg: Config, notify: str | None = None) -> None:
+        self.cfg = cfg
+        self.ready = threading.Event()
+        self.service = None
+        self.recorders: list[MemoryRecorder] = []
+        self.error: Exception | None = None
+
+        def factory(run_dir: Path, cfg: Config, kind: str) -> MemoryRecorder:
+            recorder = MemoryRecorder()
+            self.recorders.append(recorder)
+            return recorder
+
+        def on_ready(service) -> None:  # type: ignore[no-untyped-def]
+            self.service = service
+            self.ready.set()
+
+        self.options = RunOptions(cfg, signals=False, plots=False, recorder_factory=factory, on_ready=on_ready)
+        self.notify = notify
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.status = run_service(self.options)
+        except Exception as exc:  # noqa: BLE001 -- reported by the test
+            self.error = exc
+        finally:
+            self.ready.set()
+
+    def __enter__(self) -> ThreadService:
+        self.thread.start()
+        assert self.ready.wait(180), "service did not become ready"
+        if self.error is not None:
+            raise self.error
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.options.stop is not None:
+            self.options.stop("test_end")
+        self.thread.join(60)
+        assert not self.thread.is_alive()
+
+    @property
+    def fw(self):  # type: ignore[no-untyped-def]
+        return self.service.fw  # type: ignore[union-attr]
+
+    def trace(self) -> list:
+        return list(self.fw.motors.trace)
+
+    def call(self, fn, *args):  # type: ignore[no-untyped-def]
+        """Run ``fn(*args)`` on the service's loop thread and return its result."""
+        loop = self.fw.runtime._loop
+        done = threading.Event()
+        box: list = []
+
+        def job() -> None:
+            box.append(fn(*args))
+            done.set()
+
+        loop.call_soon_threadsafe(job)
+        assert done.wait(10)
+        return box[0]
+
+
+async def _request(path: str, *messages: dict, read_until_end: bool = False, limit_s: float = 60.0) -> list[dict]:
+    reader, writer = await asyncio.open_unix_connection(path)
+    replies: list[dict] = []
+    try:
+        for msg in messages:
+            writer.write((json.dumps(msg) + "\n").encode())
+            await writer.drain()
+            while True:
+                reply = json.loads(await asyncio.wait_for(reader.readline(), 10))
+                replies.append(reply)
+                if "ok" in reply:
+                    break
+        if read_until_end:
+            async with asyncio.timeout(limit_s):
+                while True:
+                    line = await reader.readline()
+                    if not line:
+                        break
+                    replies.append(json.loads(line))
+                    if replies[-1].get("event") == "end":
+                        break
+    finally:
+        writer.close()
+    return replies
+
+
+def request(path: str, *messages: dict, **kw: object) -> list[dict]:
+    return asyncio.run(_request(path, *messages, **kw))  # type: ignore[arg-type]
+
+
+def moving(trace: list) -> list:
+    return [c for c in trace if not c.is_stop]
+
+
+def test_service_holds_the_motors_runs_a_bounded_drive_and_refuses_a_second(tmp_path: Path) -> None:
+    cfg = service_config(tmp_path)
+    path = cfg.service.socket_path
+    with ThreadService(cfg) as svc:
+        assert oct(os.stat(path).st_mode & 0o777) == "0o660"
+        time.sleep(1.5)
+        status = request(path, {"op": "status"})[0]["status"]
+        assert status["mode"] == "hold" and status["command"]["reason"] in ("held", "range_missing")
+        assert moving(svc.trace()) == [], "the motors moved before any drive was requested"
+        assert status["tasks"]["control"]["hz"] == pytest.approx(20, abs=3)
+
+        results: dict[str, list[dict]] = {}
+        first = threading.Thread(
+            target=lambda: results.setdefault(
+                "first", request(path, {"op": "drive", "duration_s": 3.0}, read_until_end=True)
+            )
+        )
+        first.start()
+        time.sleep(1.0)
+        second = request(path, {"op": "drive", "duration_s": 5})
+        assert second[0]["ok"] is False and second[0]["error"].startswith("busy: a drive started by ")
+        first.join(30)
+        events = results["first"]
+        assert events[0]["ok"] and events[0]["event"] == "started"
+        statuses = [e for e in events if e.get("event") == "status"]
+        assert len(statuses) >= 8 and statuses[-1]["mode"] == "drive"
+        end = events[-1]
+        assert end["event"] == "end" and end["reason"] == "duration"
+        run_dir = Path(end["run_dir"])
+        assert run_dir.parent == tmp_path / "runs" and "summary.json" in end["files"]
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["end_reason"] == "duration" and summary["duration_s"] == pytest.approx(3.0, abs=0.1)
+        assert summary["distance_m"] > 0.2
+        assert moving(svc.trace()), "the drive never moved the robot"
+        # after the drive: held again, the last command zero, and it stays zero
+        time.sleep(0.5)
+        after = svc.trace()
+        assert after[-1].is_stop
+        time.sleep(0.5)
+        assert moving(svc.trace()[len(after):]) == []
+        assert request(path, {"op": "status"})[0]["status"]["mode"] == "hold"
+        assert svc.recorders and svc.recorders[0].get("command")
+
+
+def test_bad_requests_get_one_line_errors_and_the_service_keeps_holding(tmp_path: Path) -> None:
+    cfg = service_config(tmp_path)
+    path = cfg.service.socket_path
+    with ThreadService(cfg) as svc:
+        replies = asyncio.run(_raw_lines(path, [b"{not json\n", b"[1, 2]\n", b'{"op": "fly"}\n', b'{"op": "drive", "duration_s": 1e9}\n',
+                                                b'{"op": "cmd", "linear_m_s": 0.1}\n', b'{"op": "status"}\n']))
+        errors = [r.get("error", "") for r in replies[:5]]
+        assert errors[0].startswith("malformed JSON")
+        assert "JSON object" in errors[1]
+        assert "`op` must be one of" in errors[2]
+        assert "`duration_s` must be a number in [0.5, 600]" in errors[3]
+        assert "only on the connection that started a teleop" in errors[4]
+        assert all("\n" not in e for e in errors)
+        assert replies[5]["ok"] and replies[5]["status"]["mode"] == "hold"
+        too_long = asyncio.run(_raw_lines(path, [b'{"op": "status", "x": "' + b"a" * 70000 + b'"}\n']))
+        assert "longer than" in too_long[0]["error"]
+        assert request(path, {"op": "status"})[0]["ok"]
+        assert moving(svc.trace()) == []
+
+
+async def _raw_lines(path: str, lines: list[bytes]) -> list[dict]:
+    reader, writer = await asyncio.open_unix_connection(path)
+    out = []
+    try:
+        for line in lines:
+            writer.write(line)
+            await writer.drain()
+            out.append(json.loads(await asyncio.wait_for(reader.readline(), 10)))
+    finally:
+        writer.close()
+    return out
+
+
+def test_closing_the_connection_ends_the_drive_and_stops_the_motors(tmp_path: Path) -> None:
+    cfg = service_config(tmp_path)
+    path = cfg.service.socket_path
+
+    async def drive_then_vanish() -> float:
+        reader, writer = await asyncio.open_unix_connection(path)
+        writer.write(b'{"op": "drive", "duration_s": 30}\n')
+        await writer.drain()
+        assert json.loads(await reader.readline())["ok"]
+        await asyncio.sleep(2.0)
+        writer.transport.abort()  # as a killed client or a dropped ssh session does
+        return time.monotonic()
+
+    with ThreadService(cfg) as svc:
+        time.sleep(1.0)
+        gone_at = asyncio.run(drive_then_vanish())
+        time.sleep(0.5)
+        trace = svc.trace()
+        assert moving(trace), "never drove"
+        last_moving = max(c.t for c in moving(trace))
+        assert last_moving < gone_at + 0.1, f"motors still driven {last_moving - gone_at:.3f} s after the client vanished"
+        assert trace[-1].is_stop
+        assert request(path, {"op": "status"})[0]["status"]["mode"] == "hold"
+
+
+def test_teleop_dead_man_stops_within_its_time_and_only_the_owner_commands(tmp_path: Path) -> None:
+    cfg = service_config(tmp_path)
+    path = cfg.service.socket_path
+    deadman = cfg.service.deadman_s
+
+    async def session() -> tuple[list[float], list[dict]]:
+        reader, writer = await asyncio.open_unix_connection(path)
+
+        async def send(obj: dict) -> dict:
+            writer.write((json.dumps(obj) + "\n").encode())
+            await writer.drain()
+            while True:
+                reply = json.loads(await reader.readline())
+                if "ok" in reply:
+                    return reply
+
+        replies = [await send({"op": "teleop", "duration_s": 20})]
+        sent: list[float] = []
+        # a held key: auto-repeat at 30 Hz for 1 s, then released
+        for _ in range(30):
+            replies.append(await send({"op": "cmd", "linear_m_s": 0.2, "angular_rad_s": 0.0}))
+            sent.append(time.monotonic())
+            await asyncio.sleep(1 / 30)
+        await asyncio.sleep(1.0)
+        # another key, then the space bar
+        replies.append(await send({"op": "cmd", "linear_m_s": 0.0, "angular_rad_s": 1.0}))
+        await asyncio.sleep(0.1)
+        replies.append(await send({"op": "cmd", "linear_m_s": 0.0, "angular_rad_s": 0.0}))
+        sent.append(time.monotonic())
+        other = await _request(path, {"op": "cmd", "linear_m_s": 0.2})
+        replies.append(other[0])
+        replies.append(await send({"op": "stop"}))
+        writer.close()
+        return sent, replies
+
+    with ThreadService(cfg) as svc:
+        time.sleep(1.5)
+        sent, replies = asyncio.run(session())
+        time.sleep(0.3)
+        assert replies[0]["ok"] and replies[0]["event"] == "started"
+        assert all(r["ok"] for r in replies[1:-2])
+        assert replies[-2]["ok"] is False and "only on the connection" in replies[-2]["error"]
+        trace = svc.trace()
+        forward = [c for c in trace if c.left > 0 and c.right > 0]
+        assert forward, "the held key never drove the robot"
+        release = sent[29]  # the last repeat of the held key
+        first_stop = min(c.t for c in trace if c.t > release and c.is_stop)
+        assert first_stop - release <= deadman + 0.02, f"stopped {first_stop - release:.3f} s after the release"
+        assert not [c for c in trace if c.left > 0 and c.right > 0 and c.t > release + deadman + 0.02]
+        spin = [c for c in trace if c.left < 0 < c.right]
+        assert spin, "the turn key did nothing"
+        space = sent[30]
+        assert max(c.t for c in spin) <= space + 0.02
+        recorder = svc.recorders[-1]
+        sources = {v.source for _, v in recorder.get("command")}
+        assert "operator" in sources
+
+
+def test_teleop_under_an_obstacle_stop_allows_backing_away_only(tmp_path: Path) -> None:
+    from robot.control import Arbiter
+    from robot.state import Command, SafetyVerdict
+
+    cfg = Config()
+    arbiter = Arbiter(cfg.control)
+    ahead = SafetyVerdict(1.0, ("obstacle",))
+    forward = Command(1.0, 0.2, 0.0, "operator", "teleop")
+    back = Command(1.0, -0.3, 0.5, "operator", "teleop")
+    assert arbiter.decide(1.0, ahead, operator=forward).is_stop
+    backing = arbiter.decide(1.0, ahead, operator=back)
+    assert backing.linear_m_s == -cfg.control.slow_m_s and backing.angular_rad_s == 0.5
+    for reasons in (("frame_stale",), ("obstacle", "motor_link"), ("range_stale",)):
+        assert arbiter.decide(1.0, SafetyVerdict(1.0, reasons), operator=back).is_stop
+
+
+def test_watchdog_pings_come_from_the_loop_and_stop_when_it_freezes(tmp_path: Path) -> None:
+    notify_path = str(tmp_path / "notify.sock")
+    server = _bind_notify_socket(notify_path)
+    server.settimeout(0.05)
+    cfg = service_config(tmp_path)
+    received: list[tuple[float, bytes]] = []
+    stop = threading.Event()
+
+    def listen() -> None:
+        while not stop.is_set():
+            try:
+                received.append((time.monotonic(), server.recv(4096)))
+            except TimeoutError:
+                continue
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    old = os.environ.get("NOTIFY_SOCKET")
+    os.environ["NOTIFY_SOCKET"] = notify_path
+    try:
+        with ThreadService(cfg) as svc:
+            time.sleep(2.6)
+            frozen_at = time.monotonic()
+            svc.call(time.sleep, 2.0)  # the loop thread blocked for 2 s
+            thawed_at = frozen_at + 2.0
+            time.sleep(2.0)
+            # the control task killed: the loop runs on but the watchdog is no longer fed
+            killed_at = time.monotonic()
+            svc.call(svc.fw.loop.tasks["control"].kill)
+            time.sleep(1.5)
+    finally:
+        if old is None:
+            os.environ.pop("NOTIFY_SOCKET", None)
+        else:
+            os.environ["NOTIFY_SOCKET"] = old
+        stop.set()
+        listener.join()
+        server.close()
+    kinds = [m.split(b"\n")[0] for _, m in received]
+    assert kinds[0] == b"STATUS=warming the Numba kernels" and b"READY=1" in kinds
+    pings = [t for t, m in received if m == b"WATCHDOG=1"]
+    before = [t for t in pings if t < frozen_at]
+    gaps = [b - a for a, b in zip(before, before[1:], strict=False)]
+    period = 1 / cfg.loop.watchdog_hz
+    assert len(before) >= 3 and all(abs(g - period) < 0.1 for g in gaps), gaps
+    assert not [t for t in pings if frozen_at + 0.05 < t < thawed_at - 0.05], "pinged while the loop was frozen"
+    assert [t for t in pings if thawed_at < t < killed_at], "pings did not resume after the freeze"
+    assert not [t for t in pings if t > killed_at + period + 0.1], "pinged with the control task dead"
+    assert kinds[-1] == b"STOPPING=1"
