@@ -433,6 +433,8 @@ class Service:
                 except (ConnectionError, RuntimeError):
                     pass
             session.recorder.write("status", now, status)
+            x, y, yaw = self.fw.odometry.pose
+            session.recorder.write("pose", now, {"x": round(x, 4), "y": round(y, 4), "yaw": round(yaw, 4), "source": "odometry"})
             if now - last_timing >= 1.0:
                 session.recorder.write("timing", now, self.fw.loop.stats())
                 last_timing = now

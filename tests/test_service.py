@@ -475,9 +475,10 @@ def test_watchdog_pings_come_from_the_loop_and_stop_when_it_freezes(tmp_path: Pa
     def listen() -> None:
         while not stop.is_set():
             try:
-                received.append((time.monotonic(), server.recv(4096)))
+                message = server.recv(4096)
             except TimeoutError:
                 continue
+            received.append((time.monotonic(), message))
 
     listener = threading.Thread(target=listen, daemon=True)
     listener.start()
@@ -513,3 +514,146 @@ def test_watchdog_pings_come_from_the_loop_and_stop_when_it_freezes(tmp_path: Pa
     assert [t for t in pings if thawed_at < t < killed_at], "pings did not resume after the freeze"
     assert not [t for t in pings if t > killed_at + period + 0.1], "pinged with the control task dead"
     assert kinds[-1] == b"STOPPING=1"
+
+
+# -- `robot run` as systemd starts it, and `robot drive` against it ----------------------------
+
+
+def _robot(*args: str, **kw):  # type: ignore[no-untyped-def]
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **kw.pop("env", {})}
+    return subprocess.Popen([sys.executable, "-m", "robot", *args], env=env, **kw)
+
+
+def _wait_for(predicate, timeout_s: float, what: str) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def test_robot_run_under_a_notify_socket_ready_watchdog_freeze_and_sigterm(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+
+    from robot.recording import Recording
+
+    config = write_config(tmp_path)
+    notify_path = str(tmp_path / "notify.sock")
+    server = _bind_notify_socket(notify_path)
+    server.settimeout(0.05)
+    received: list[tuple[float, bytes]] = []
+    stop = threading.Event()
+
+    def listen() -> None:
+        while not stop.is_set():
+            try:
+                message = server.recv(4096)
+            except TimeoutError:
+                continue
+            received.append((time.monotonic(), message))
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    proc = _robot(
+        "run", "--config", str(config), "--no-plots",
+        env={"NOTIFY_SOCKET": notify_path, "WATCHDOG_USEC": "2000000"},
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    try:
+        _wait_for(lambda: any(m.startswith(b"READY=1") for _, m in received), 180, "READY=1")
+        time.sleep(2.2)
+        # a drive, so that SIGTERM catches the motors turning (the connection stays open: it is
+        # the drive's lifeline)
+        client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        client.connect(str(tmp_path / "robot.sock"))
+        client.sendall(b'{"op": "drive", "duration_s": 60}\n')
+        assert json.loads(client.makefile().readline())["ok"]
+        time.sleep(1.5)
+        frozen_at = time.monotonic()
+        proc.send_signal(signal.SIGSTOP)  # the whole process frozen
+        time.sleep(1.6)
+        proc.send_signal(signal.SIGCONT)
+        thawed_at = time.monotonic()
+        time.sleep(1.6)
+        term_at = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+        client.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        stop.set()
+        listener.join()
+        server.close()
+    assert proc.returncode == 128 + signal.SIGTERM, stderr.decode()[-2000:]
+    ready_at = next(t for t, m in received if m.startswith(b"READY=1"))
+    pings = [t for t, m in received if m == b"WATCHDOG=1"]
+    steady = [t for t in pings if ready_at < t < frozen_at]
+    assert len(steady) >= 6
+    rate = (len(steady) - 1) / (steady[-1] - steady[0])
+    assert rate == pytest.approx(2.0, rel=0.1), f"watchdog pings at {rate:.2f} Hz, configured 2 Hz"
+    assert not [t for t in pings if frozen_at + 0.05 < t < thawed_at - 0.05], "pinged while frozen"
+    assert [t for t in pings if thawed_at < t < term_at], "pings did not come back after the freeze"
+    stopping = [t for t, m in received if m.startswith(b"STOPPING=1")]
+    assert stopping and stopping[0] >= term_at, stderr.decode()[-3000:]
+    # the interrupted drive's recording: the wheels end at zero
+    runs = sorted((tmp_path / "runs").iterdir())
+    assert len(runs) == 1
+    summary = json.loads((runs[0] / "summary.json").read_text())
+    assert summary["end_reason"] == "SIGTERM"
+    wheels = [m.value for m in Recording(runs[0], topics=["/wheels"])]
+    assert any(w["left"] != 0 or w["right"] != 0 for w in wheels), "the drive never moved the wheels"
+    assert wheels[-1]["left"] == 0.0 and wheels[-1]["right"] == 0.0
+
+
+def test_robot_drive_through_the_service_live_status_run_folder_and_a_refused_second(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+
+    config = write_config(tmp_path)
+    service = _robot("run", "--config", str(config), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        _wait_for(lambda: (tmp_path / "robot.sock").exists(), 180, "the service's socket")
+        time.sleep(1.0)
+        drive = _robot("drive", "--config", str(config), "--duration", "5", stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        time.sleep(2.0)
+        second = _robot("drive", "--config", str(config), "--duration", "5", stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        _, second_err = second.communicate(timeout=60)
+        _, drive_err = drive.communicate(timeout=120)
+    finally:
+        service.send_signal(signal.SIGTERM)
+        _, service_err = service.communicate(timeout=60)
+    assert second.returncode == 2
+    assert "refused the drive: busy: a drive started by " in second_err.decode()
+    text = drive_err.decode()
+    assert drive.returncode == 0, text
+    status_lines = [line for line in text.splitlines() if line.startswith("drive ") and " m/s " in line]
+    assert len(status_lines) >= 3, text  # not a terminal: one line a second
+    assert "range" in status_lines[-1] and "Hz camera:" in status_lines[-1] and "overruns" in status_lines[-1]
+    assert "drive ended: duration" in text
+    run_dir = Path(text.split("run folder: ")[1].split()[0])
+    assert run_dir.parent == tmp_path / "runs"
+    files = {p.name for p in run_dir.iterdir()}
+    assert {"summary.json", "recording-0000.mcap", "report"} <= files, files
+    plots = {p.name for p in (run_dir / "report").iterdir()}
+    assert {"report.html", "trajectory.png", "range.png", "commands.png", "timing.png", "detections.png"} <= plots, plots
+    assert json.loads((run_dir / "summary.json").read_text())["end_reason"] == "duration"
+
+
+def test_standalone_drive_owns_the_hardware_and_a_second_process_is_told_who_has_it(tmp_path: Path) -> None:
+    import subprocess
+
+    config = write_config(tmp_path)
+    first = _robot("drive", "--config", str(config), "--duration", "4", stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _wait_for(lambda: (tmp_path / "hardware.lock").exists() and (tmp_path / "hardware.lock").read_text(), 120, "the lock")
+    second = _robot("drive", "--config", str(config), "--duration", "4", stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _, second_err = second.communicate(timeout=120)
+    _, first_err = first.communicate(timeout=180)
+    assert first.returncode == 0, first_err.decode()[-2000:]
+    assert "no service on" in first_err.decode() and "run folder: " in first_err.decode()
+    assert second.returncode == 2
+    line = second_err.decode().strip().splitlines()[-1]
+    assert line.startswith("robot: error: the robot's hardware is in use by robot drive (standalone) (pid ")

@@ -82,6 +82,11 @@ class Odometry:
         self._cmd = (0.0, 0.0)
         self._log: list[tuple[float, float, float, float, float]] = []  # t, x, y, theta, |speed|
 
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """Dead-reckoned (x, y, yaw) since the start, metres and radians, at the last advance."""
+        return self._pose
+
     def advance(self, t: float, linear_m_s: float, angular_rad_s: float) -> None:
         """The command ``(linear_m_s, angular_rad_s)`` applies from ``t`` on."""
         if self._t is not None and t > self._t:
