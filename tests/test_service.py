@@ -657,3 +657,68 @@ def test_standalone_drive_owns_the_hardware_and_a_second_process_is_told_who_has
     assert second.returncode == 2
     line = second_err.decode().strip().splitlines()[-1]
     assert line.startswith("robot: error: the robot's hardware is in use by robot drive (standalone) (pid ")
+
+
+def test_keys_decode_to_commands() -> None:
+    from robot.teleop import KeyDecoder, key_command
+
+    decoder = KeyDecoder()
+    assert list(decoder.feed(b"w \x1b[A\x1b")) == ["w", "space", "up"]
+    assert list(decoder.feed(b"[Dx\x03")) == ["left", "x", "ctrl-c"]  # an escape split across reads
+    assert key_command("w", 0.2, 1.5, 0.1) == (0.2, 0.0)
+    assert key_command("down", 0.2, 1.5, 0.1) == (-0.1, 0.0)
+    assert key_command("d", 0.2, 1.5, 0.1) == (0.0, -1.5)
+    assert key_command("space", 0.2, 1.5, 0.1) == (0.0, 0.0)
+    assert key_command("z", 0.2, 1.5, 0.1) is None
+
+
+def test_robot_teleop_in_a_terminal_drives_while_a_key_is_held_and_records_demonstrations(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+
+    from robot.recording import read_demonstrations
+
+    config = write_config(tmp_path)
+    service = _robot("run", "--config", str(config), "--no-plots", stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    master, slave = os.openpty()
+    output = bytearray()
+    try:
+        _wait_for(lambda: (tmp_path / "robot.sock").exists(), 180, "the service's socket")
+        time.sleep(1.0)
+        teleop = _robot("teleop", "--config", str(config), "--duration", "30", stdin=slave, stdout=slave, stderr=slave)
+        os.close(slave)
+
+        def drain() -> None:
+            while True:
+                try:
+                    data = os.read(master, 4096)
+                except OSError:
+                    return
+                if not data:
+                    return
+                output.extend(data)
+
+        reader = threading.Thread(target=drain, daemon=True)
+        reader.start()
+        _wait_for(lambda: b"teleop: w/a/s/d" in output, 60, "the teleop prompt")
+        for _ in range(45):  # 'w' held for 1.5 s (auto-repeat at 30 Hz)
+            os.write(master, b"w")
+            time.sleep(1 / 30)
+        time.sleep(1.0)
+        os.write(master, b"x")
+        assert teleop.wait(60) == 0, output.decode(errors="replace")[-2000:]
+        reader.join(5)
+    finally:
+        os.close(master)
+        service.send_signal(signal.SIGTERM)
+        service.communicate(timeout=60)
+    text = output.decode(errors="replace")
+    assert "teleop ended: stop_request" in text
+    run_dir = Path(text.split("run folder (demonstrations): ")[1].split()[0])
+    demos = list(read_demonstrations(run_dir))
+    assert len(demos) >= 60, len(demos)  # every frame recorded: about 30 per second
+    assert all(d.bgr.shape == (240, 320, 3) for d in demos[:3])
+    driven = [d for d in demos if d.source == "operator" and d.linear_m_s > 0]
+    assert len(driven) >= 20, "too few frames paired with the operator's forward command"
+    # after the key was let go, the frames are paired with a stop
+    assert demos[-1].linear_m_s == 0.0
