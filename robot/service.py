@@ -669,7 +669,7 @@ async def _serve(options: RunOptions) -> int:
                 if options.on_ready is not None:
                     options.on_ready(service)
                 session = options.session
-                if session is None and cfg.service.mission_s > 0:
+                if session is None and cfg.service.mission_s > 0 and claim_boot_mission(Path(cfg.service.runs_dir)):
                     session = SessionRequest("drive", cfg.service.mission_s, client="boot mission")
                 if session is not None:
                     started = service.start_session(session, sink=options.sink)
@@ -690,6 +690,33 @@ async def _serve(options: RunOptions) -> int:
             await service.wait_background()
     log.info("stopped: %s", exit_reason)
     return 128 + int(getattr(signal, exit_reason)) if exit_reason in ("SIGTERM", "SIGHUP", "SIGINT") else 0
+
+
+BOOT_ID_PATH = Path("/proc/sys/kernel/random/boot_id")
+
+
+def claim_boot_mission(runs_dir: Path, boot_id_path: Path = BOOT_ID_PATH) -> bool:
+    """True the first time in this boot (``[service] mission_s``): a service restarted after a
+    crash or a watchdog kill must not start the mission drive again. The boot's id is kept in
+    ``runs_dir/.mission-boot``; without a readable boot id the mission is refused (holding is
+    the safe side)."""
+    try:
+        boot = boot_id_path.read_text().strip()
+    except OSError as exc:
+        log.warning("boot mission refused: cannot read %s: %s", boot_id_path, exc)
+        return False
+    marker = runs_dir / ".mission-boot"
+    with contextlib.suppress(OSError):
+        if marker.read_text().strip() == boot:
+            log.warning("boot mission already started in this boot (a restart): holding")
+            return False
+    try:
+        runs_dir.mkdir(parents=True, exist_ok=True)
+        marker.write_text(boot + "\n")
+    except OSError as exc:
+        log.warning("boot mission refused: cannot write %s: %s", marker, exc)
+        return False
+    return True
 
 
 def format_status_line(status: dict[str, Any], width: int = 120) -> str:

@@ -722,3 +722,16 @@ def test_robot_teleop_in_a_terminal_drives_while_a_key_is_held_and_records_demon
     assert len(driven) >= 20, "too few frames paired with the operator's forward command"
     # after the key was let go, the frames are paired with a stop
     assert demos[-1].linear_m_s == 0.0
+
+
+def test_a_boot_mission_starts_once_per_boot_never_again_after_a_restart(tmp_path: Path) -> None:
+    from robot.service import claim_boot_mission
+
+    boot = tmp_path / "boot_id"
+    boot.write_text("1111-aaaa\n")
+    runs = tmp_path / "runs"
+    assert claim_boot_mission(runs, boot)
+    assert not claim_boot_mission(runs, boot)  # the service restarted in the same boot
+    boot.write_text("2222-bbbb\n")  # rebooted
+    assert claim_boot_mission(runs, boot)
+    assert not claim_boot_mission(runs, tmp_path / "missing")

@@ -34,7 +34,7 @@ ensure_venv() {
         local log="$VENV/install-$extras.log"
         echo "installing the project with extras [$extras] into $VENV (log: $log)" >&2
         if ! { "$VENV/bin/python" -m pip install --upgrade pip &&
-            "$VENV/bin/python" -m pip install -e "$ROOT[$extras]"; } >"$log" 2>&1; then
+            "$VENV/bin/python" -m pip install -e "${ROOT}[$extras]"; } >"$log" 2>&1; then
             tail -n 30 "$log" >&2
             die "installing the project failed; the whole log is in $log"
         fi
