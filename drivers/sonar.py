@@ -25,6 +25,11 @@ Readings (``Range.t`` is the loop time at which the trigger pulse was sent):
   it is a glitch on the echo line or something touching the transducers; either way the
   reading cannot be trusted and the safety layer must treat it as a fault.
 
+Calibration. ``scale`` and ``offset_m`` (from ``robot calibrate sonar``) map the raw range
+of the echo width to the distance from the sensor's face: ``range = scale * raw + offset_m``.
+The limits ``min_range_m`` / ``max_range_m`` and the sigma apply to the calibrated range. The
+defaults (1, 0) give the raw range; calibration itself reads the sensor that way.
+
 Ping rate. The datasheet asks for at least 60 ms between pings (echoes of the previous
 burst die down). :meth:`HCSR04.measure` called earlier *waits* on the loop clock until
 ``min_period_s`` has passed since the previous ping; it never raises for that, so a
@@ -63,6 +68,10 @@ SIGMA_FLOOR_M = 0.005
 #: one-sigma range error proportional to distance: the speed of sound changes by 0.17 %
 #: per degree C, and the air temperature is not measured (about +-6 C around the default)
 SIGMA_RELATIVE = 0.01
+#: accepted calibration: ``scale`` and ``offset_m`` (the bounds of ``[robot] sonar_scale`` and
+#: ``sonar_offset_m``)
+SCALE_RANGE = (0.5, 1.5)
+OFFSET_RANGE_M = (-0.5, 0.5)
 
 
 def echo_range_m(width_s: float, speed_of_sound_m_s: float = SPEED_OF_SOUND_M_S) -> float:
@@ -87,13 +96,16 @@ def classify_echo(
     speed_of_sound_m_s: float = SPEED_OF_SOUND_M_S,
     min_range_m: float = SONAR_MIN_RANGE_M,
     max_range_m: float = SONAR_MAX_RANGE_M,
+    scale: float = 1.0,
+    offset_m: float = 0.0,
 ) -> Range:
     """The reading for a complete echo pulse of ``width_s`` seconds from a ping sent at ``t``.
 
-    Longer than the round trip to ``max_range_m``: ``NO_ECHO`` (nothing within range).
-    Shorter than the round trip to ``min_range_m``: ``FAILED`` (see the module docstring).
+    The range is ``scale * raw + offset_m`` (the calibration; raw from the pulse width).
+    Beyond ``max_range_m``: ``NO_ECHO`` (nothing within range). Below ``min_range_m``:
+    ``FAILED`` (see the module docstring).
     """
-    range_m = echo_range_m(width_s, speed_of_sound_m_s)
+    range_m = scale * echo_range_m(width_s, speed_of_sound_m_s) + offset_m
     if not math.isfinite(range_m) or range_m < min_range_m:
         return Range(t, RangeState.FAILED)
     if range_m > max_range_m:
@@ -127,7 +139,9 @@ class HCSR04:
     to ``Device.pin_factory`` (gpiozero picks lgpio on a Pi 4). ``echo_timeout_s`` bounds
     the wait for the whole echo pulse after the ping and must be longer than the round
     trip to ``max_range_m``. ``warn_every_misses`` limits the :class:`MissedEcho`
-    warnings to one for the first miss and one per that many further misses.
+    warnings to one for the first miss and one per that many further misses. ``scale`` and
+    ``offset_m`` are the calibration (``range = scale * raw + offset_m``, see the module
+    docstring), in :data:`SCALE_RANGE` and :data:`OFFSET_RANGE_M`.
 
     The counters ``pings``, ``valid``, ``no_echo`` and ``failed`` count returned readings.
     """
@@ -146,6 +160,8 @@ class HCSR04:
         min_range_m: float = SONAR_MIN_RANGE_M,
         speed_of_sound_m_s: float = SPEED_OF_SOUND_M_S,
         warn_every_misses: int = 20,
+        scale: float = 1.0,
+        offset_m: float = 0.0,
     ) -> None:
         # every attribute close() touches exists before anything can raise
         self._trigger: GPIODevice | None = None
@@ -187,6 +203,12 @@ class HCSR04:
             )
         if isinstance(warn_every_misses, bool) or not isinstance(warn_every_misses, int) or warn_every_misses < 1:
             raise DriverConfigError("warn_every_misses", warn_every_misses, "an integer >= 1")
+        if not (_number(scale) and SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]):
+            raise DriverConfigError("scale", scale, f"a number in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}]")
+        if not (_number(offset_m) and OFFSET_RANGE_M[0] <= offset_m <= OFFSET_RANGE_M[1]):
+            raise DriverConfigError(
+                "offset_m", offset_m, f"a number in [{OFFSET_RANGE_M[0]:g}, {OFFSET_RANGE_M[1]:g}] m"
+            )
 
         self.trigger_pin = trigger
         self.echo_pin = echo
@@ -195,6 +217,8 @@ class HCSR04:
         self.min_range_m = float(min_range_m)
         self.speed_of_sound_m_s = float(speed_of_sound_m_s)
         self.warn_every_misses = warn_every_misses
+        self.scale = float(scale)
+        self.offset_m = float(offset_m)
 
         try:
             if pin_factory is None:
@@ -374,6 +398,7 @@ class HCSR04:
             return self._record(classify_echo(
                 t, width_s, speed_of_sound_m_s=self.speed_of_sound_m_s,
                 min_range_m=self.min_range_m, max_range_m=self.max_range_m,
+                scale=self.scale, offset_m=self.offset_m,
             ))
         finally:
             self._ping = None

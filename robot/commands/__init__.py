@@ -7,4 +7,4 @@ subparsers (``sub.add_parser(NAME, ...)``) and sets ``func=run`` as its default,
 """
 
 #: module names under ``robot.commands``, in the order ``robot --help`` lists them
-MODULES: tuple[str, ...] = ("run", "drive", "teleop", "check", "motors_off")
+MODULES: tuple[str, ...] = ("run", "drive", "teleop", "check", "motors_off", "calibrate")
