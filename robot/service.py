@@ -195,6 +195,7 @@ class Service:
         self._rates: dict[str, float] = {}
         self._rate_snapshot: tuple[float, dict[str, int]] | None = None
         self._operator_timer: asyncio.TimerHandle | None = None
+        self._log_handler: logging.Handler | None = None
         self._server: asyncio.AbstractServer | None = None
         self._clients: set[asyncio.Task[None]] = set()
         self._background: set[asyncio.Future[Any]] = set()
@@ -317,6 +318,7 @@ class Service:
         )
         self.session = session
         self.sessions_run += 1
+        self._log_handler = _log_handler(recorder)
         loop = asyncio.get_running_loop()
         session.deadline = loop.call_at(now + request.duration_s, self.end_session, "duration")
         fw.recorder = recorder
@@ -352,6 +354,9 @@ class Service:
         self.session = None
         summary = self._session_summary(session)
         session.recorder.write("session", now, {"event": "end", "reason": reason})
+        if self._log_handler is not None:
+            logging.getLogger().removeHandler(self._log_handler)
+            self._log_handler = None
         fw.recorder = NullRecorder()
         log.info("%s ended (%s): %s", session.request.kind, reason, session.run_dir)
         self.notifier.status("holding: motors stopped until a drive is requested")
@@ -562,6 +567,18 @@ class Service:
             self.operator_command(owned, linear, angular)
             return {"ok": True}
         raise RequestError(f"`op` must be one of cmd, drive, status, stop, teleop; got {op!r}")
+
+
+def _log_handler(recorder: Recorder) -> logging.Handler | None:
+    """Record the process's log lines (INFO and up from the robot, warnings from the rest) on
+    the session's ``log`` channel."""
+    try:
+        from robot.recording import RecorderLogHandler
+    except ImportError:
+        return None
+    handler = RecorderLogHandler(recorder)
+    logging.getLogger().addHandler(handler)
+    return handler
 
 
 def _peer_text(writer: asyncio.StreamWriter) -> str:

@@ -288,7 +288,10 @@ def moving(trace: list) -> list:
     return [c for c in trace if not c.is_stop]
 
 
-def test_service_holds_the_motors_runs_a_bounded_drive_and_refuses_a_second(tmp_path: Path) -> None:
+def test_service_holds_the_motors_runs_a_bounded_drive_and_refuses_a_second(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level("INFO", logger="robot")  # as `robot run` sets it
     cfg = service_config(tmp_path)
     path = cfg.service.socket_path
     with ThreadService(cfg) as svc:
@@ -330,6 +333,7 @@ def test_service_holds_the_motors_runs_a_bounded_drive_and_refuses_a_second(tmp_
         assert moving(svc.trace()[len(after):]) == []
         assert request(path, {"op": "status"})[0]["status"]["mode"] == "hold"
         assert svc.recorders and svc.recorders[0].get("command")
+        assert any("drive started" in v["message"] for _, v in svc.recorders[0].get("log")), "log lines not recorded"
 
 
 def test_bad_requests_get_one_line_errors_and_the_service_keeps_holding(tmp_path: Path) -> None:

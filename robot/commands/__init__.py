@@ -7,4 +7,6 @@ subparsers (``sub.add_parser(NAME, ...)``) and sets ``func=run`` as its default,
 """
 
 #: module names under ``robot.commands``, in the order ``robot --help`` lists them
-MODULES: tuple[str, ...] = ("run", "drive", "teleop", "check", "motors_off", "calibrate")
+MODULES: tuple[str, ...] = (
+    "run", "drive", "teleop", "check", "motors_off", "calibrate", "replay", "report",
+)
