@@ -37,9 +37,11 @@ import json
 import logging
 import math
 import os
+import shutil
 import signal
 import socket
 import struct
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -64,6 +66,8 @@ MAX_LINE_BYTES = 64 * 1024
 GOALS: tuple[str, ...] = ("tape",)
 #: how often a session's client gets a status line
 STATUS_PERIOD_S = 0.25
+#: longest a run's report may take before it is given up
+REPORT_TIMEOUT_S = 300.0
 
 
 class RequestError(UsageError):
@@ -196,6 +200,8 @@ class Service:
         self._rate_snapshot: tuple[float, dict[str, int]] | None = None
         self._operator_timer: asyncio.TimerHandle | None = None
         self._log_handler: logging.Handler | None = None
+        #: the process is on its way out (a signal): sessions end without their report
+        self.stopping = False
         self._server: asyncio.AbstractServer | None = None
         self._clients: set[asyncio.Task[None]] = set()
         self._background: set[asyncio.Future[Any]] = set()
@@ -360,16 +366,22 @@ class Service:
         fw.recorder = NullRecorder()
         log.info("%s ended (%s): %s", session.request.kind, reason, session.run_dir)
         self.notifier.status("holding: motors stopped until a drive is requested")
-        loop = asyncio.get_running_loop()
-        job = loop.run_in_executor(None, self._finish_files, session, summary)
+        job = asyncio.ensure_future(self._finish(session, summary))
         self._background.add(job)
         job.add_done_callback(self._background.discard)
-        job.add_done_callback(lambda f: self._announce_end(session, f))
 
-    def _announce_end(self, session: Session, job: asyncio.Future[Any]) -> None:
-        error = job.exception()
-        if error is not None:
-            log.error("finishing %s failed: %s", session.run_dir, error)
+    async def _finish(self, session: Session, summary: dict[str, Any]) -> None:
+        """Close the recording and write the summary (on a thread), then the report (in a
+        niced child process: plotting holds the GIL for seconds, which would starve the loop),
+        then tell the client."""
+        loop = asyncio.get_running_loop()
+        try:
+            await loop.run_in_executor(None, self._finish_files, session, summary)
+            if self.plots and not self.stopping:
+                # (a stopping service has seconds to exit: `robot report RUN_DIR` makes it later)
+                await self._report(session.run_dir)
+        except (OSError, ValueError) as exc:
+            log.error("finishing %s failed: %s", session.run_dir, exc)
         session.result = {
             "event": "end",
             "reason": session.end_reason,
@@ -380,6 +392,25 @@ class Service:
             with contextlib.suppress(ConnectionError, RuntimeError):
                 session.sink(session.result)
         session.done.set()
+
+    async def _report(self, run_dir: Path) -> None:
+        command = [sys.executable, "-m", "robot", "report", str(run_dir)]
+        nice = shutil.which("nice")
+        if nice is not None:
+            command = [nice, "-n", "10", *command]
+        proc = await asyncio.create_subprocess_exec(
+            *command, stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE
+        )
+        try:
+            async with asyncio.timeout(REPORT_TIMEOUT_S):
+                _, stderr = await proc.communicate()
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+            log.warning("report for %s took longer than %.0f s: stopped", run_dir, REPORT_TIMEOUT_S)
+            return
+        if proc.returncode != 0:
+            log.warning("report for %s failed: %s", run_dir, stderr.decode(errors="replace").strip()[-300:])
 
     def _session_summary(self, session: Session) -> dict[str, Any]:
         fw = self.fw
@@ -402,19 +433,12 @@ class Service:
         }
 
     def _finish_files(self, session: Session, summary: dict[str, Any]) -> None:
-        """Off the loop thread: close the recording, write the summary and the report."""
+        """Off the loop thread: close the recording, write the summary."""
         session.recorder.close()
         status = getattr(session.recorder, "status", None)
         if status is not None:
             summary["recording"] = status()
         (session.run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if self.plots:
-            from robot.report import write_report
-
-            try:
-                write_report(session.run_dir)
-            except (OSError, ValueError, UsageError) as exc:
-                log.warning("report for %s failed: %s", session.run_dir, exc)
 
     def _prune_runs(self, current: Path) -> None:
         try:
@@ -667,6 +691,7 @@ async def _serve(options: RunOptions) -> int:
 
         def on_signal(name: str) -> None:
             log.info("%s: stopping", name)
+            service.stopping = True
             service.end_session(name)
             fw.loop.request_stop(name)
 
@@ -701,6 +726,7 @@ async def _serve(options: RunOptions) -> int:
             for sig in signals:
                 loop.remove_signal_handler(sig)
             notifier.stopping(status=f"stopping: {fw.loop.stop_reason or exit_reason}")
+            service.stopping = True
             service.end_session(fw.loop.stop_reason or "exit")
             fw.stop_motors()
             await service.close_server()
