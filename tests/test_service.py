@@ -739,3 +739,50 @@ def test_a_boot_mission_starts_once_per_boot_never_again_after_a_restart(tmp_pat
     boot.write_text("2222-bbbb\n")  # rebooted
     assert claim_boot_mission(runs, boot)
     assert not claim_boot_mission(runs, tmp_path / "missing")
+
+
+def test_robot_drive_flags_out_of_bounds_are_one_line_usage_errors(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    config = write_config(tmp_path)
+    cases = {
+        ("--duration", "100000"): "robot: error: `--duration` must be a number in [0.5, 600] s; got 100000.0",
+        ("--speed", "3"): "robot: error: `--speed` must be a number in [0.01, 0.25] m/s; got 3.0",
+        ("--goal", "moon"): "robot: error: `--goal` must be one of tape; got 'moon'",
+    }
+    for args, expected in cases.items():
+        done = subprocess.run(
+            [sys.executable, "-m", "robot", "drive", "--config", str(config), *args], capture_output=True, text=True, timeout=60
+        )
+        assert done.returncode == 2 and done.stderr.strip() == expected, (args, done.stderr)
+    assert not (tmp_path / "hardware.lock").exists(), "a refused request touched the hardware"
+
+
+def test_an_ssh_drop_sighup_to_robot_drive_stops_the_drive_and_prints_the_run_folder(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+
+    config = write_config(tmp_path)
+    service = _robot("run", "--config", str(config), "--no-plots", stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        _wait_for(lambda: (tmp_path / "robot.sock").exists(), 180, "the service's socket")
+        time.sleep(1.0)
+        drive = _robot("drive", "--config", str(config), "--duration", "60", stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        time.sleep(3.0)
+        hup_at = time.monotonic()
+        drive.send_signal(signal.SIGHUP)
+        _, err = drive.communicate(timeout=60)
+        ended_in = time.monotonic() - hup_at
+        status = request(str(tmp_path / "robot.sock"), {"op": "status"})[0]["status"]
+    finally:
+        service.send_signal(signal.SIGTERM)
+        service.communicate(timeout=60)
+    text = err.decode()
+    assert drive.returncode == 128 + signal.SIGHUP, text
+    assert "drive ended: stop_request" in text and "run folder: " in text
+    assert ended_in < 5.0
+    assert status["mode"] == "hold" and status["command"]["linear_m_s"] == 0.0
+    run_dir = Path(text.split("run folder: ")[1].split()[0])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["end_reason"].startswith("stop_request") and summary["duration_s"] < 10

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 from robot.commands.run import add_config_argument, load
@@ -22,6 +24,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+@contextlib.contextmanager
+def flag_names(flags: dict[str, str]) -> Iterator[None]:
+    """Re-raise a request error with the command line's flag names in place of the keys."""
+    from robot.errors import UsageError
+    from robot.service import RequestError
+
+    try:
+        yield
+    except RequestError as exc:
+        text = str(exc)
+        for key, flag in flags.items():
+            text = text.replace(f"`{key}`", f"`{flag}`")
+        raise UsageError(text) from None
+
+
 def run(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -38,5 +55,6 @@ def run(args: argparse.Namespace) -> int:
     # the request is validated where it is served; validate here too for a fast, local error
     from robot.service import validate_request
 
-    validate_request({"op": "drive", **request}, cfg)
+    with flag_names({"duration_s": "--duration", "speed_m_s": "--speed", "goal": "--goal"}):
+        validate_request({"op": "drive", **request}, cfg)
     return asyncio.run(client.drive(cfg, request, socket_path=args.socket))

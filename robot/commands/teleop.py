@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from robot.commands.drive import flag_names
 from robot.commands.run import add_config_argument, load
 
 
@@ -26,8 +27,9 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load(args)
     speed = cfg.control.cruise_m_s if args.speed is None else args.speed
-    validate_request({"op": "teleop", "duration_s": args.duration}, cfg)
-    validate_command({"linear_m_s": speed, "angular_rad_s": args.turn}, cfg)
+    with flag_names({"duration_s": "--duration", "linear_m_s": "--speed", "angular_rad_s": "--turn"}):
+        validate_request({"op": "teleop", "duration_s": args.duration}, cfg)
+        validate_command({"linear_m_s": speed, "angular_rad_s": args.turn}, cfg)
     return asyncio.run(
         teleop(cfg, duration_s=args.duration, speed_m_s=speed, turn_rad_s=args.turn, socket_path=args.socket)
     )
