@@ -205,8 +205,9 @@ def check_models(paths: Sequence[Path]) -> Row:
 # -- Numba's cache ------------------------------------------------------------------------------
 
 
-def _cached_kernels() -> list[tuple[str, Path, Path]]:
-    """(name, index file Numba reads, source file) of every kernel compiled with ``cache=True``."""
+def _cached_kernels() -> list[tuple[str, Path, Path, object]]:
+    """(name, index file Numba reads, source file, dispatcher) of every kernel compiled with
+    ``cache=True``."""
     from numba.core.dispatcher import Dispatcher
 
     found = []
@@ -224,8 +225,18 @@ def _cached_kernels() -> list[tuple[str, Path, Path]]:
             # numba.core.caching._CacheImpl: "<module>.<qualname>-<first line>.py<XY><abiflags>.nbi"
             base = f"{name.rsplit('.', 1)[-1]}.{func.__qualname__}".replace("<", "").replace(">", "")
             index = f"{base}-{func.__code__.co_firstlineno}.py{sys.version_info[0]}{sys.version_info[1]}{abiflags}.nbi"
-            found.append((f"{name}.{func.__qualname__}", Path(cache_path) / index, Path(func.__code__.co_filename)))
+            found.append((f"{name}.{func.__qualname__}", Path(cache_path) / index, Path(func.__code__.co_filename), obj))
     return found
+
+
+def _is_cached(index: Path, source: Path, dispatcher: object) -> bool:
+    """Whether Numba would load this kernel from its cache: its index holds entries for the
+    source as it is now (Numba's own test: the index stores the source's mtime and size)."""
+    try:
+        return bool(dispatcher._cache._cache_file._load_index())  # type: ignore[attr-defined]
+    except (AttributeError, OSError, EOFError, ValueError):
+        # not Numba's layout (another version): fall back on file times
+        return index.is_file() and index.stat().st_mtime >= source.stat().st_mtime
 
 
 def check_numba_cache() -> Row:
@@ -245,7 +256,7 @@ def check_numba_cache() -> Row:
     where, from_env = numba_cache_dir()
     origin = "from NUMBA_CACHE_DIR" if from_env else "beside the source, NUMBA_CACHE_DIR not set"
     entries = _cached_kernels()
-    cold = [name for name, index, source in entries if not index.is_file() or index.stat().st_mtime < source.stat().st_mtime]
+    cold = [name for name, index, source, dispatcher in entries if not _is_cached(index, source, dispatcher)]
     if cold:
         state = (
             f"cold: {len(cold)} of {len(entries)} kernels not cached (the next start compiles them, "

@@ -166,7 +166,7 @@ def test_numba_cache_row_counts_the_cached_kernels(tmp_path: Path) -> None:
     row = check.check_numba_cache()
     assert row.status == check.OK
     kernels = check._cached_kernels()
-    names = {name for name, _, _ in kernels}
+    names = {name for name, _, _, _ in kernels}
     dispatchers = {
         f"{module.__name__}.{obj.py_func.__qualname__}": obj
         for module in (sys.modules[m] for m in list(sys.modules) if m.startswith("kernels."))
@@ -177,9 +177,22 @@ def test_numba_cache_row_counts_the_cached_kernels(tmp_path: Path) -> None:
     assert names == {name for name, d in dispatchers.items() if d.stats.cache_path is not None}
     assert {"kernels.detect._detect", "kernels.transforms._dct", "kernels.background._refine"} <= names
     assert f"of {len(kernels)} kernels" in row.detail or f"all {len(kernels)} kernels" in row.detail
-    for _, index, source in kernels:
+    for _, index, source, _ in kernels:
         assert index.name.endswith(f".py{sys.version_info[0]}{sys.version_info[1]}.nbi")
         assert source.name.endswith(".py") and source.exists()
+
+
+def test_an_empty_numba_cache_is_reported_cold_for_every_kernel(tmp_path: Path, sim_config: Path) -> None:
+    import subprocess
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache")}
+    done = subprocess.run(
+        [sys.executable, "-m", "robot", "check", "--config", str(sim_config)],
+        capture_output=True, text=True, timeout=120, env=env,
+    )
+    row = next(line for line in done.stdout.splitlines() if line.strip().startswith("numba cache"))
+    count = len(check._cached_kernels())
+    assert f"cold: {count} of {count} kernels not cached" in row, row
 
 
 # -- camera -------------------------------------------------------------------------------------
