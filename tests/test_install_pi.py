@@ -83,6 +83,7 @@ def test_dry_run_lists_every_step_in_order_and_changes_nothing(stubs: tuple[Path
         "python3 -m venv --system-site-packages /opt/robot/venv",
         f"/opt/robot/venv/bin/python -m pip install '{ROOT}[pi]'",
         "/opt/robot/venv/bin/python -m pip install --ignore-installed --no-deps 'simplejpeg>=1.7'",
+        "ln -sfn /opt/robot/venv/bin/robot /usr/local/bin/robot",
         "write /etc/robot/robot.toml (owner root:robot, mode 0640) unless it exists",
         "write /var/lib/robot/calibration.toml (owner robot:robot, mode 0660) unless it exists",
         f"install -m 0644 {ROOT}/systemd/robot.service /etc/systemd/system/robot.service",
@@ -105,7 +106,7 @@ def test_dry_run_commands_can_be_pasted_into_a_shell(stubs: tuple[Path, Path]) -
     pasted = [shlex.split(line) for line in run if line not in notes]
     assert {words[0] for words in pasted} == {
         "apt-get", "env", "groupadd", "useradd", "usermod", "install", "systemctl", "python3",
-        "/opt/robot/venv/bin/python", "runuser",
+        "/opt/robot/venv/bin/python", "runuser", "ln",
     }
     warm = next(words for words in pasted if "runuser" in words and "-c" in words)
     assert warm[-1] == 'import kernels; print(f"kernels compiled in {kernels.warm_up():.0f} s")'

@@ -9,7 +9,8 @@ from pathlib import Path
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", type=Path, action="append", default=None, metavar="FILE",
-        help="config TOML over the defaults (repeatable: later files override earlier ones)",
+        help="config TOML over the defaults (repeatable: later files override earlier ones; "
+        "default: /etc/robot/robot.toml and /var/lib/robot/calibration.toml when installed)",
     )
 
 
@@ -21,10 +22,19 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=run)
 
 
+#: read when no ``--config`` is given, if the first exists: the robot's config as
+#: scripts/install-pi writes it, then the calibration over it (so that `robot drive` on the
+#: robot finds the service's socket and bounds without options)
+INSTALLED_CONFIGS = (Path("/etc/robot/robot.toml"), Path("/var/lib/robot/calibration.toml"))
+
+
 def load(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from robot.config import load_config
 
-    return load_config(args.config)
+    paths = args.config
+    if paths is None and INSTALLED_CONFIGS[0].is_file():
+        paths = [p for p in INSTALLED_CONFIGS if p.is_file()]
+    return load_config(paths)
 
 
 def run(args: argparse.Namespace) -> int:
