@@ -14,6 +14,10 @@ from robot.errors import UsageError
 
 log = logging.getLogger("robot")
 
+#: ``robot eval MODEL``: each in ``robot.eval.<MODEL>`` with ``evaluate(args) -> dict`` and
+#: ``format_result(dict) -> str``
+EVAL_MODELS: tuple[str, ...] = ()
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, status 2, like every other usage error
@@ -59,14 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print summary.json to stdout")
 
     ev = sub.add_parser("eval", help="measure a perception stage on a dataset or simulated drives")
-    ev.add_argument("stage", choices=("detection",), help="what to evaluate")
-    where = ev.add_mutually_exclusive_group(required=True)
+    ev.add_argument("stage", choices=("detection", *EVAL_MODELS), help="what to evaluate")
+    where = ev.add_mutually_exclusive_group()
     where.add_argument("--dataset", type=Path, help="a folder in CDnet layout (input/, groundtruth/, ROI.bmp, temporalROI.txt)")
     where.add_argument("--world", help="simulated drives on this world (bundled name or TOML path)")
     ev.add_argument("--method", action="append", default=None, help="only these methods (repeatable)")
     ev.add_argument("--duration", type=_positive_float("--duration"), default=40.0, help="sim seconds per drive (--world)")
     ev.add_argument("--seed", type=int, default=0, help="seed of the simulated drive (--world)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.add_argument("--data", type=Path, default=None, help="models: the dataset (its test split is scored)")
+    ev.add_argument("--model", type=Path, default=None, help="models: the ONNX file (default models/STAGE.onnx)")
 
     bench = sub.add_parser("bench", help="measure the kernels and the detection stage on this machine")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
@@ -150,6 +156,15 @@ def format_table(summary: dict) -> str:  # type: ignore[type-arg]
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.stage in EVAL_MODELS:
+        import importlib
+
+        module = importlib.import_module(f"robot.eval.{args.stage}")
+        result = module.evaluate(args)
+        print(json.dumps(result, indent=2) if args.json else module.format_result(result))
+        return 0
+    if args.dataset is None and args.world is None:
+        raise UsageError("`robot eval detection` needs --dataset DIR or --world NAME")
     if args.dataset is not None:
         from robot.eval.cdnet import METHODS, evaluate_cdnet
 

@@ -1,0 +1,169 @@
+"""What every ``robot train MODEL`` shares: seeds, the ONNX export with its checks, the card.
+
+Training imports PyTorch (the ``train`` extra: ``pip install -e ".[train]"``); the runtime never
+does. :func:`require_torch` turns a missing PyTorch into a one-line usage error.
+
+The export (:func:`export_onnx`) uses ``torch.onnx.export(dynamo=True)``, then
+``onnx.checker.check_model(full_check=True)``, then runs the same inputs through PyTorch and
+onnxruntime and refuses a file whose outputs differ by more than ``PARITY_ATOL`` (1e-4).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.errors import UsageError
+from robot.inference import ModelCard, OnnxModel, TensorSpec, latency_ms, write_card
+from robot.loop import DEVICE_PRESETS
+
+#: largest difference allowed between PyTorch's and onnxruntime's outputs on the same input
+PARITY_ATOL = 1e-4
+#: the factor from this machine's latency to the Pi 4's (docs/architecture.md, device speed)
+PI4_NUMERIC_FACTOR = DEVICE_PRESETS["pi4"].numeric
+
+
+def require_torch() -> Any:
+    try:
+        import torch
+    except ImportError:
+        raise UsageError(
+            "training needs PyTorch: pip install -e \".[train]\" (torch==2.13.0, the CPU build)"
+        ) from None
+    return torch
+
+
+def seed_everything(seed: int, threads: int | None = None) -> None:
+    """Seed Python, NumPy and PyTorch; deterministic kernels; ``threads`` intra-op threads."""
+    torch = require_torch()
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    if threads is not None:
+        torch.set_num_threads(threads)
+
+
+def count_parameters(model: Any) -> int:
+    return int(sum(p.numel() for p in model.parameters()))
+
+
+def files_hash(paths: list[Path]) -> str:
+    """SHA-256 over the files' relative names and contents, in sorted order (the dataset hash)."""
+    digest = hashlib.sha256()
+    for path in sorted(paths):
+        digest.update(path.name.encode())
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def export_onnx(
+    model: Any,
+    examples: tuple[Any, ...],
+    path: str | Path,
+    *,
+    input_names: list[str],
+    output_names: list[str],
+    dynamic_batch: bool = True,
+) -> float:
+    """Export ``model`` (eval mode) to ``path``, check it, and return the largest absolute
+    difference between PyTorch's and onnxruntime's outputs on ``examples`` (<= PARITY_ATOL,
+    else :class:`UsageError`)."""
+    torch = require_torch()
+    import onnx
+    import onnxruntime as ort
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.eval()
+    dynamic_shapes = None
+    if dynamic_batch:
+        batch = torch.export.Dim("batch", min=1, max=1024)
+        dynamic_shapes = tuple({0: batch} for _ in examples)
+    with torch.no_grad():
+        program = torch.onnx.export(
+            model, examples, dynamo=True, input_names=input_names, output_names=output_names,
+            dynamic_shapes=dynamic_shapes, optimize=True, verbose=False,
+        )
+        program.save(str(path), external_data=False)
+        expected = model(*examples)
+    onnx.checker.check_model(onnx.load(str(path)), full_check=True)
+    expected = expected if isinstance(expected, tuple | list) else (expected,)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    found = session.run(None, {name: x.detach().cpu().numpy() for name, x in zip(input_names, examples, strict=True)})
+    worst = max(float(np.max(np.abs(e.detach().cpu().numpy() - f))) for e, f in zip(expected, found, strict=True))
+    if not worst <= PARITY_ATOL:
+        raise UsageError(f"{path}: onnxruntime's outputs differ from PyTorch's by {worst:.2e} (> {PARITY_ATOL:g})")
+    return worst
+
+
+def onnx_specs(path: str | Path) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
+    """The graph's inputs and outputs as card specs (a dynamic batch axis becomes "batch")."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    types = {"tensor(float)": "float32", "tensor(int64)": "int64", "tensor(uint8)": "uint8"}
+
+    def spec(node: Any) -> TensorSpec:
+        shape = tuple(d if isinstance(d, int) else "batch" for d in node.shape)
+        return TensorSpec(node.name, shape, types.get(node.type, node.type))
+
+    return tuple(spec(n) for n in session.get_inputs()), tuple(spec(n) for n in session.get_outputs())
+
+
+def finish_card(
+    path: str | Path,
+    *,
+    name: str,
+    task: str,
+    preprocess: dict[str, Any],
+    classes: tuple[str, ...] | list[str] = (),
+    dataset: dict[str, Any],
+    training: dict[str, Any],
+    parameters: int,
+    metrics: dict[str, Any],
+    parity_max_abs: float,
+    threads: tuple[int, ...] = (1, 3),
+) -> ModelCard:
+    """Measure the exported model's latency here (1 and 3 threads), project it to the Pi 4
+    (x ``PI4_NUMERIC_FACTOR``), and write the card beside the model."""
+    inputs, outputs = onnx_specs(path)
+    card = ModelCard(name=name, task=task, inputs=inputs, outputs=outputs, preprocess=preprocess, classes=tuple(classes))
+    latency: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR}
+    for n in threads:
+        measured = latency_ms(OnnxModel(path, threads=n, card=card))
+        latency[f"threads_{n}"] = {**measured, "pi4_estimate_median": round(measured["median"] * PI4_NUMERIC_FACTOR, 3)}
+    card = ModelCard(
+        name=name,
+        task=task,
+        inputs=inputs,
+        outputs=outputs,
+        preprocess=preprocess,
+        classes=tuple(classes),
+        dataset=dataset,
+        training={**training, "onnx_parity_max_abs": parity_max_abs},
+        parameters=parameters,
+        metrics=metrics,
+        latency_ms=latency,
+    )
+    write_card(path, card)
+    return card
+
+
+def _machine() -> str:
+    import platform
+
+    return f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_implementation()} {platform.python_version()}"
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    Path(path).write_text(json.dumps(data, indent=2) + "\n")

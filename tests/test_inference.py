@@ -1,0 +1,87 @@
+"""The ONNX runtime wrapper and the export every ``robot train`` uses: parity, cards, bad files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot.inference import ModelError, OnnxModel, read_card
+from robot.learn.common import count_parameters, export_onnx, finish_card, seed_everything
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    import torch
+
+    seed_everything(0, threads=1)
+    model = torch.nn.Sequential(
+        torch.nn.Conv2d(3, 8, 3, padding=1), torch.nn.ReLU(), torch.nn.AdaptiveAvgPool2d(1), torch.nn.Flatten(),
+        torch.nn.Linear(8, 4),
+    )
+    path = tmp_path_factory.mktemp("m") / "tiny.onnx"
+    worst = export_onnx(model, (torch.randn(2, 3, 32, 32),), path, input_names=["image"], output_names=["logits"])
+    assert worst <= 1e-4
+    finish_card(
+        path, name="tiny", task="classify", preprocess={"size": [32, 32]}, classes=["a", "b", "c", "d"],
+        dataset={"hash": "x"}, training={"epochs": 0}, parameters=count_parameters(model), metrics={}, parity_max_abs=worst,
+        threads=(1,),
+    )
+    return path
+
+
+def test_export_writes_a_card_with_the_graph_shapes_parity_and_latency(tiny: Path) -> None:
+    card = read_card(tiny)
+    assert card.inputs[0].name == "image" and card.inputs[0].shape == ("batch", 3, 32, 32)
+    assert card.outputs[0].shape == ("batch", 4)
+    assert card.training["onnx_parity_max_abs"] <= 1e-4
+    assert card.parameters == 3 * 8 * 9 + 8 + 8 * 4 + 4
+    lat = card.latency_ms["threads_1"]
+    assert lat["median"] > 0 and lat["pi4_estimate_median"] == pytest.approx(lat["median"] * 10, rel=1e-3)
+
+
+def test_model_runs_any_batch_and_rejects_wrong_inputs(tiny: Path) -> None:
+    model = OnnxModel(tiny, threads=1)
+    assert model.run(np.zeros((5, 3, 32, 32), np.float32))[0].shape == (5, 4)
+    with pytest.raises(ValueError, match=r"input 'image' must have shape \['batch', 3, 32, 32\]; got \[1, 3, 31, 32\]"):
+        model.run(np.zeros((1, 3, 31, 32), np.float32))
+    with pytest.raises(ValueError, match="must be a float32 array; got float64"):
+        model.run(np.zeros((1, 3, 32, 32)))
+
+
+def test_missing_corrupt_or_mismatched_models_stop_with_the_file_and_shapes(tiny: Path, tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="model file not found"):
+        OnnxModel(tmp_path / "none.onnx")
+    lonely = tmp_path / "lonely.onnx"
+    lonely.write_bytes(tiny.read_bytes())
+    with pytest.raises(ModelError, match="lonely.json: model card missing"):
+        OnnxModel(lonely)
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(tiny.read_bytes()[:200])
+    (tmp_path / "corrupt.json").write_text(tiny.with_suffix(".json").read_text())
+    with pytest.raises(ModelError, match="corrupt.onnx: onnxruntime cannot load it"):
+        OnnxModel(corrupt)
+    wrong = tmp_path / "wrong.onnx"
+    wrong.write_bytes(tiny.read_bytes())
+    card = json.loads(tiny.with_suffix(".json").read_text())
+    card["inputs"][0]["shape"] = ["batch", 3, 64, 64]
+    (tmp_path / "wrong.json").write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=r"wrong.onnx: input 'image' expected shape \['batch', 3, 64, 64\] \(from its card\), found 'image' with shape \['batch', 3, 32, 32\]"):
+        OnnxModel(wrong)
+    (tmp_path / "bad.onnx").write_bytes(tiny.read_bytes())
+    (tmp_path / "bad.json").write_text('{"name": 1}')
+    with pytest.raises(ModelError, match="bad.json: not a model card"):
+        OnnxModel(tmp_path / "bad.onnx")
+
+
+def test_the_runtime_never_imports_torch() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, robot.app, robot.service, robot.inference, robot.cli; robot.cli.build_parser(); "
+        "sys.exit('torch' in sys.modules)"
+    )
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
