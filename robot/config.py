@@ -226,6 +226,18 @@ class ServiceConfig:
 
 
 @dataclass(frozen=True)
+class ModelsConfig:
+    """The ONNX models (docs/models.md): where they are, and onnxruntime's threads."""
+
+    #: folder holding NAME.onnx and NAME.json (empty: the models/ folder shipped with the firmware)
+    dir: str = ""
+    #: intra-op threads of each onnxruntime session (the compute pool runs sessions side by side)
+    threads: int = field(default=1, metadata=_num(1, 4))
+    #: which follower finds the path: the U-Net (`segment`) or the colour threshold (`colour`)
+    path_follower: str = field(default="colour", metadata=_choice("segment", "colour"))
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -235,6 +247,7 @@ class Config:
     robot: RobotConfig = field(default_factory=RobotConfig)
     drivers: DriversConfig = field(default_factory=DriversConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+    models: ModelsConfig = field(default_factory=ModelsConfig)
 
     def replace(self, section: str, **changes: Any) -> Config:
         return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
