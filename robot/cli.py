@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="measure the kernels and the detection stage on this machine")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--repeats", type=int, default=200, help="timed calls per entry (default 200)")
+    bench.add_argument("--config", type=Path, action="append", default=None, help="config TOML ([models] dir and threads)")
     bench_sub = bench.add_subparsers(dest="bench_command", required=False, parser_class=_Parser)
     tasks = bench_sub.add_parser("tasks", help="per-task step costs for the simulation's cost model")
     tasks.add_argument("--world", default="office")
@@ -191,11 +192,26 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         if not 1 <= args.repeats <= 100000:
             raise UsageError(f"`--repeats` must be in [1, 100000]; got {args.repeats}")
-        result = bench_all(repeats=args.repeats)
+        from robot.config import load_config
+
+        cfg = load_config(args.config)
+        models_dir = Path(cfg.models.dir) if cfg.models.dir else None
+        result = bench_all(repeats=args.repeats, model_threads=cfg.models.threads, models_dir=models_dir)
         if args.json:
             print(json.dumps(result, indent=2))
         else:
             print(kernel_table(result))
+            for name, row in result["models"].items():
+                print(
+                    f"model {name:<10} median {row['median_ms']} ms, p99 {row['p99_ms']} ms (1 thread); "
+                    f"per frame {row['per_frame_ms']} ms, Pi 4 ~{row['pi4_ms_estimate']} ms (x10, estimate)"
+                )
+            p = result["perception"]
+            print(
+                f"per-frame perception: {p['total_ms']} ms of work here; on 3 cores {p['frame_ms']['cores_3']} ms, "
+                f"Pi 4 ~{p['pi4_frame_ms_estimate']['cores_3']} ms (x{p['pi4_factor']:g}, budget {p['budget_ms']:g} ms)"
+                + (f"; not yet trained: {', '.join(p['missing_models'])}" if p["missing_models"] else "")
+            )
             for size in ("320x240", "640x480"):
                 row = result["kernels"][f"detect_{size}"]
                 print(

@@ -1,0 +1,98 @@
+"""``robot bench``'s models part: each ONNX model's latency (one thread and the configured
+threads), and the whole per-frame perception projected to the Pi 4.
+
+The per-frame perception is every stage that runs on each camera frame: the DCT/DWT detection
+(the kernels' whole stage at 320x240), the U-Net, the detector, the classifier on the frame's
+obstacle crops and the position MLP on their boxes (``CROPS_PER_FRAME`` of each, batched), and
+the place classifier (it could run less often; it is counted on every frame here). The stages
+are independent jobs of the loop's compute pool, so the frame's time on ``cores`` cores is the
+makespan of the stages scheduled longest-first onto that many cores; the projection multiplies
+the time measured here by the device factor for numeric work (``PI4_FACTOR``, 10, documented in
+docs/architecture.md), an estimate, not a measurement on a Pi.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.bench_kernels import PI4_FACTOR
+from robot.inference import MODELS_DIR, OnnxModel, read_card
+
+#: obstacles per frame the classifier and the position MLP are costed for
+CROPS_PER_FRAME = 4
+#: the Pi 4's frame budget (30 Hz) and the cores perception may use
+BUDGET_MS = 33.0
+BUDGET_CORES = 3
+#: models in the per-frame perception and how many inputs each gets per frame
+PER_FRAME = {"segment": 1, "detector": 1, "classifier": CROPS_PER_FRAME, "position": CROPS_PER_FRAME, "place": 1}
+
+
+def _median_ms(model: OnnxModel, batch: int, repeats: int) -> tuple[float, float]:
+    import time
+
+    shapes = [tuple(batch if isinstance(d, str) else d for d in spec.shape) for spec in model.card.inputs]
+    inputs = [np.random.default_rng(0).random(shape).astype(spec.dtype) for shape, spec in zip(shapes, model.card.inputs, strict=True)]
+    for _ in range(5):
+        model.run(*inputs)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        model.run(*inputs)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times)), float(np.percentile(times, 99))
+
+
+def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: int = 100) -> dict[str, Any]:
+    """Each model in ``models_dir``: median and p99 ms at batch 1 on one thread and on
+    ``threads`` threads, and at its per-frame batch on one thread."""
+    folder = Path(models_dir) if models_dir else MODELS_DIR
+    out: dict[str, Any] = {}
+    for path in sorted(folder.glob("*.onnx")):
+        card = read_card(path)
+        one = OnnxModel(path, threads=1, card=card)
+        median1, p991 = _median_ms(one, 1, repeats)
+        row: dict[str, Any] = {"median_ms": round(median1, 4), "p99_ms": round(p991, 4), "threads": 1}
+        if threads > 1:
+            many = OnnxModel(path, threads=threads, card=card)
+            median_n, p99_n = _median_ms(many, 1, repeats)
+            row[f"threads_{threads}"] = {"median_ms": round(median_n, 4), "p99_ms": round(p99_n, 4)}
+        batch = PER_FRAME.get(path.stem, 1)
+        if batch > 1:
+            median_b, _ = _median_ms(one, batch, repeats)
+            row[f"batch_{batch}_median_ms"] = round(median_b, 4)
+        row["per_frame_ms"] = row.get(f"batch_{batch}_median_ms", row["median_ms"])
+        row["pi4_ms_estimate"] = round(row["per_frame_ms"] * PI4_FACTOR, 3)
+        out[path.stem] = row
+    return out
+
+
+def schedule_ms(stages: dict[str, float], cores: int) -> float:
+    """Makespan of independent stages scheduled longest first onto ``cores`` cores."""
+    loads = [0.0] * cores
+    for ms in sorted(stages.values(), reverse=True):
+        loads[loads.index(min(loads))] += ms
+    return max(loads) if loads else 0.0
+
+
+def perception_budget(detect_ms: float, models: dict[str, Any]) -> dict[str, Any]:
+    """The per-frame perception here and projected to the Pi 4 on 1..3 cores."""
+    stages = {"detection": detect_ms}
+    for name in PER_FRAME:
+        if name in models:
+            stages[name] = models[name]["per_frame_ms"]
+    missing = sorted(set(PER_FRAME) - set(models))
+    here = {c: round(schedule_ms(stages, c), 4) for c in (1, 2, 3)}
+    pi4 = {c: round(v * PI4_FACTOR, 3) for c, v in here.items()}
+    return {
+        "stages_ms": {k: round(v, 4) for k, v in stages.items()},
+        "missing_models": missing,
+        "total_ms": round(sum(stages.values()), 4),
+        "frame_ms": {f"cores_{c}": v for c, v in here.items()},
+        "pi4_frame_ms_estimate": {f"cores_{c}": v for c, v in pi4.items()},
+        "pi4_factor": PI4_FACTOR,
+        "budget_ms": BUDGET_MS,
+        "within_budget_on_3_cores": pi4[BUDGET_CORES] <= BUDGET_MS,
+    }

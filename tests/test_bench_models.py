@@ -1,0 +1,38 @@
+"""The model bench and the per-frame perception projection."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from robot.bench_models import BUDGET_MS, bench_models, perception_budget, schedule_ms
+from robot.learn.common import count_parameters, export_onnx, finish_card, seed_everything
+
+
+def test_longest_first_schedule_onto_cores() -> None:
+    stages = {"a": 5.0, "b": 4.0, "c": 3.0, "d": 3.0}
+    assert schedule_ms(stages, 1) == 15.0
+    assert schedule_ms(stages, 2) == 8.0  # a | b, then c onto b (7), d onto a (8)
+    assert schedule_ms(stages, 3) == 6.0  # a | b | c, then d onto c
+    assert schedule_ms({}, 3) == 0.0
+
+
+def test_bench_models_and_budget_on_a_small_model(tmp_path: Path) -> None:
+    import torch
+
+    seed_everything(0, threads=1)
+    model = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+    path = tmp_path / "position.onnx"
+    worst = export_onnx(model, (torch.randn(3, 4),), path, input_names=["box"], output_names=["floor"])
+    finish_card(path, name="position", task="regress", preprocess={}, dataset={}, training={},
+                parameters=count_parameters(model), metrics={}, parity_max_abs=worst, threads=(1,))
+    rows = bench_models(models_dir=tmp_path, threads=2, repeats=20)
+    row = rows["position"]
+    assert row["median_ms"] > 0 and "threads_2" in row and "batch_4_median_ms" in row
+    assert row["pi4_ms_estimate"] == pytest.approx(row["per_frame_ms"] * 10, rel=1e-3)
+    budget = perception_budget(0.25, rows)
+    assert set(budget["stages_ms"]) == {"detection", "position"}
+    assert budget["missing_models"] == ["classifier", "detector", "place", "segment"]
+    assert budget["pi4_frame_ms_estimate"]["cores_3"] == pytest.approx(budget["frame_ms"]["cores_3"] * 10, abs=0.01)
+    assert budget["within_budget_on_3_cores"] == (budget["pi4_frame_ms_estimate"]["cores_3"] <= BUDGET_MS)
