@@ -53,7 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--charge", choices=("model", "measured"), default="model",
         help="charge compute from the cost model (reproducible, default) or from measured wall time",
     )
-    sim.add_argument("--config", type=Path, default=None, help="config TOML over the defaults")
+    sim.add_argument(
+        "--config", type=Path, action="append", default=None, help="config TOML over the defaults (repeatable, layered)"
+    )
     sim.add_argument(
         "--fault", action="append", default=[], metavar="NAME@START[:END]",
         help="inject a fault, e.g. camera_black@10:12, sonar_no_echo@5, kill:path@8, slow:path@3:6",

@@ -85,7 +85,8 @@ class SimOptions:
     device_speed: str = "1"
     realtime: bool = False
     charge: ChargeMode = "model"
-    config: Path | None = None
+    #: config files layered over the defaults, in order
+    config: list[Path] | None = None
     faults: list[FaultWindow] = field(default_factory=list)
     progress: bool = True
     plots: bool = True
@@ -333,6 +334,6 @@ def write_run(run: SimRun, out: Path, *, plots: bool = True) -> dict[str, Any]:
 def options_dict(options: SimOptions) -> dict[str, Any]:
     d = dataclasses.asdict(options)
     d["out"] = str(options.out) if options.out else None
-    d["config"] = str(options.config) if options.config else None
+    d["config"] = [str(p) for p in options.config] if options.config else None
     d["faults"] = [f"{w.name}@{w.start_s:g}" + (f":{w.end_s:g}" if w.end_s is not None else "") for w in options.faults]
     return d
