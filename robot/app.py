@@ -56,6 +56,19 @@ def ground_plane(cfg: Config) -> GroundPlane:
     return GroundPlane(camera, r.camera_height_m, r.camera_pitch_deg, r.camera_x_m)
 
 
+def path_follower(cfg: Config, ground: GroundPlane) -> ColourPathFollower:
+    """The path follower ``[models] path_follower`` names: the U-Net (``segment``, a missing or
+    mis-shaped model stops start-up naming the file) or the colour-threshold baseline."""
+    kwargs = {"lookahead_m": cfg.control.lookahead_m, "black_luma": cfg.safety.black_frame_luma}
+    if cfg.models.path_follower == "segment":
+        from robot.inference import OnnxModel, model_path
+        from robot.perception.segment import SegmentPathFollower
+
+        model = OnnxModel(model_path(cfg, "segment"), threads=cfg.models.threads)
+        return SegmentPathFollower(cfg.path, ground, model, **kwargs)
+    return ColourPathFollower(cfg.path, ground, **kwargs)
+
+
 class Firmware:
     def __init__(
         self,
@@ -79,10 +92,8 @@ class Firmware:
         self.safety = Safety(cfg.safety, cfg.loop, cfg.control, confirm_frames=cfg.detect.confirm_frames)
         self.tracker = PathTracker(cfg.control)
         self.arbiter = Arbiter(cfg.control)
-        self.follower = ColourPathFollower(
-            cfg.path, ground_plane(cfg), lookahead_m=cfg.control.lookahead_m, black_luma=cfg.safety.black_frame_luma
-        )
         ground = ground_plane(cfg)
+        self.follower = path_follower(cfg, ground)
         self.detector = ObstacleDetector(
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
         )

@@ -198,6 +198,12 @@ class OnnxModel:
         return self.session.run(None, feeds)
 
 
+def model_path(cfg: Any, name: str) -> Path:
+    """``NAME.onnx`` in ``[models] dir`` (or the shipped models/ folder)."""
+    folder = Path(cfg.models.dir) if cfg.models.dir else MODELS_DIR
+    return folder / f"{name}.onnx"
+
+
 def load_model(name_or_path: str | Path, *, threads: int = 1) -> OnnxModel:
     """A committed model by name (``models/NAME.onnx``) or a path to an ``.onnx`` file."""
     path = Path(name_or_path)
