@@ -36,6 +36,8 @@ class ColourPathFollower:
         self.floor_x = floor_x[self.top :]
         self.floor_y = floor_y[self.top :]
         self.usable = np.isfinite(self.floor_x) & (self.floor_x <= cfg.max_range_m)
+        #: floor distance of every pixel of the region (NaN above the horizon)
+        self.floor_d = np.hypot(self.floor_x, self.floor_y).astype(np.float32)
         self.low = np.array(cfg.hsv_low, np.uint8)
         self.high = np.array(cfg.hsv_high, np.uint8)
         self.size = (ground.camera.width_px, height)
@@ -60,23 +62,22 @@ class ColourPathFollower:
             raise ValueError(f"path follower expects {self.size[0]}x{self.size[1]} frames; got {frame.size}")
         if frame_is_dark(frame, self.black_luma):
             return PathEstimate(t=frame.t, found=False, frame_ok=False)
-        rows, cols = np.nonzero(self.mask(frame))
-        if rows.size < self.cfg.min_pixels:
-            return PathEstimate(t=frame.t, found=False, pixels=int(rows.size))
-        x = self.floor_x[rows, cols]
-        y = self.floor_y[rows, cols]
-        dist = np.hypot(x, y)
+        on = self.mask(frame) > 0
+        pixels = int(np.count_nonzero(on))
+        if pixels < self.cfg.min_pixels:
+            return PathEstimate(t=frame.t, found=False, pixels=pixels)
+        dist = self.floor_d[on]
         visible = float(dist.max())
         reach = min(self.lookahead_m, visible)
         band = np.abs(dist - reach) < 0.05
         if np.count_nonzero(band) < 5:
             band = dist >= np.percentile(dist, 80)
-        tx, ty = float(x[band].mean()), float(y[band].mean())
+        tx, ty = float(self.floor_x[on][band].mean()), float(self.floor_y[on][band].mean())
         curvature = 2.0 * ty / max(tx * tx + ty * ty, 1e-6)
         return PathEstimate(
             t=frame.t,
             found=True,
-            pixels=int(rows.size),
+            pixels=pixels,
             target_x_m=tx,
             target_y_m=ty,
             curvature_1_m=curvature,
