@@ -16,7 +16,7 @@ log = logging.getLogger("robot")
 
 #: ``robot eval MODEL``: each in ``robot.eval.<MODEL>`` with ``evaluate(args) -> dict`` and
 #: ``format_result(dict) -> str``
-EVAL_MODELS: tuple[str, ...] = ()
+EVAL_MODELS: tuple[str, ...] = ("place", "classifier", "segment", "position", "detector")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -28,7 +28,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 from drivers.sim.body import RobotBody
-from drivers.sim.world import TEXTURES, WALL_THICKNESS_M, Obstacle, Wall, WorldSpec
+from drivers.sim.world import WALL_THICKNESS_M, Obstacle, Wall, WorldSpec
 
 #: segmentation classes of :meth:`SimWorld.render_labels`; obstacle classes outside this
 #: table are labelled "other"
@@ -114,10 +114,10 @@ def _material_name(kind: str, texture: str) -> str:
     return f"{kind}_{texture}"
 
 
-def _add_texture_materials(asset: ET.Element, kind: str, names: set[str]) -> None:
+def _add_texture_materials(asset: ET.Element, kind: str, names: set[str], spec: WorldSpec) -> None:
     """One builtin texture and material per preset used, for walls or floors."""
     for name in sorted(names):
-        preset = TEXTURES[name]
+        preset = spec.texture(name)
         attrs = {
             "name": _material_name(kind, name), "type": "2d", "builtin": preset.builtin,
             "rgb1": _f(*preset.rgb1), "rgb2": _f(*preset.rgb2), "width": str(TEXTURE_PX), "height": str(TEXTURE_PX),
@@ -272,8 +272,8 @@ def build_mjcf(spec: WorldSpec, body: RobotBody) -> MjcfWorld:
     _sub(visual, "headlight", ambient="0.32 0.32 0.32", diffuse="0.22 0.22 0.22", specular="0 0 0")
 
     asset = _sub(root, "asset")
-    _add_texture_materials(asset, "wall", {r.wall_texture for r in spec.rooms})
-    _add_texture_materials(asset, "floor", {r.floor_texture for r in spec.rooms})
+    _add_texture_materials(asset, "wall", {r.wall_texture for r in spec.rooms}, spec)
+    _add_texture_materials(asset, "floor", {r.floor_texture for r in spec.rooms}, spec)
     _add_obstacle_materials(asset, spec)
     _sub(asset, "material", name="tape", rgba=_f(*spec.path.colour, 1.0), specular="0.1",
          shininess="0.2", reflectance="0")

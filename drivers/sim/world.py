@@ -151,6 +151,83 @@ TEXTURES: dict[str, TexturePreset] = {
     "checker": TexturePreset(
         "checker", (0.85, 0.85, 0.85), (0.25, 0.25, 0.25), "none", (0.0, 0.0, 0.0), 0.0,
         (1.0, 1.0), "high-contrast 0.5 m checkerboard"),
+    # presets of the room kinds' palettes (ROOM_KIND_PALETTES)
+    "paint_grey": TexturePreset(
+        "flat", (0.70, 0.71, 0.72), (0.70, 0.71, 0.72), "random", (0.62, 0.63, 0.64), 0.05,
+        (0.5, 0.5), "light grey paint"),
+    "paint_white": TexturePreset(
+        "flat", (0.93, 0.93, 0.92), (0.93, 0.93, 0.92), "random", (0.85, 0.85, 0.84), 0.03,
+        (0.5, 0.5), "white gloss paint"),
+    "stone": TexturePreset(
+        "checker", (0.78, 0.74, 0.66), (0.72, 0.68, 0.60), "edge", (0.60, 0.57, 0.50), 0.0,
+        (1.2, 0.8), "sandstone cladding, 0.6 x 0.4 m slabs"),
+    "wall_tiles": TexturePreset(
+        "checker", (0.92, 0.94, 0.95), (0.88, 0.90, 0.92), "edge", (0.62, 0.66, 0.70), 0.0,
+        (0.3, 0.3), "white wall tiles, 0.15 m, grey grout"),
+    "block": TexturePreset(
+        "checker", (0.58, 0.58, 0.56), (0.54, 0.54, 0.52), "edge", (0.40, 0.40, 0.39), 0.0,
+        (0.8, 0.4), "grey concrete blocks, 0.4 x 0.2 m"),
+    "linoleum_grey": TexturePreset(
+        "flat", (0.60, 0.60, 0.58), (0.60, 0.60, 0.58), "random", (0.52, 0.52, 0.51), 0.06,
+        (0.5, 0.5), "speckled grey linoleum"),
+    "linoleum_blue": TexturePreset(
+        "flat", (0.52, 0.58, 0.68), (0.52, 0.58, 0.68), "random", (0.46, 0.51, 0.60), 0.06,
+        (0.5, 0.5), "speckled blue-grey linoleum"),
+    "carpet_blue": TexturePreset(
+        "flat", (0.24, 0.30, 0.44), (0.24, 0.30, 0.44), "random", (0.18, 0.23, 0.35), 0.35,
+        (0.25, 0.25), "dark blue needle-felt carpet"),
+    "carpet_tiles": TexturePreset(
+        "checker", (0.40, 0.36, 0.32), (0.34, 0.31, 0.28), "random", (0.30, 0.27, 0.24), 0.2,
+        (1.0, 1.0), "brown carpet tiles, 0.5 m, laid in alternating directions"),
+    "marble": TexturePreset(
+        "checker", (0.90, 0.88, 0.84), (0.70, 0.66, 0.60), "random", (0.80, 0.78, 0.74), 0.1,
+        (1.6, 1.6), "cream and beige marble slabs, 0.8 m"),
+    "tiles_dark": TexturePreset(
+        "checker", (0.36, 0.36, 0.38), (0.30, 0.30, 0.32), "edge", (0.20, 0.20, 0.21), 0.0,
+        (1.2, 1.2), "dark stone tiles, 0.6 m"),
+    "epoxy": TexturePreset(
+        "flat", (0.56, 0.64, 0.60), (0.56, 0.64, 0.60), "random", (0.62, 0.70, 0.66), 0.02,
+        (0.5, 0.5), "sealed grey-green epoxy floor"),
+    "epoxy_white": TexturePreset(
+        "flat", (0.84, 0.85, 0.86), (0.84, 0.85, 0.86), "random", (0.76, 0.77, 0.78), 0.02,
+        (0.5, 0.5), "sealed white epoxy floor"),
+    "planks_rough": TexturePreset(
+        "checker", (0.46, 0.36, 0.25), (0.40, 0.31, 0.22), "edge", (0.25, 0.19, 0.13), 0.0,
+        (2.4, 0.5), "worn wide floor planks, 1.2 x 0.25 m"),
+    "asphalt": TexturePreset(
+        "flat", (0.36, 0.35, 0.34), (0.36, 0.35, 0.34), "random", (0.46, 0.45, 0.43), 0.3,
+        (0.25, 0.25), "dark sealed warehouse concrete"),
+}
+
+#: the kinds of room (``[[rooms]] kind``): the place classes of the learned room classifier.
+#: A kind stands for a consistent look shared across worlds (its palette below) and a layout
+#: (corridors are narrow, halls large).
+ROOM_KINDS: tuple[str, ...] = ("corridor", "office", "hall", "lab", "storage")
+
+
+@dataclass(frozen=True, slots=True)
+class KindPalette:
+    """What rooms of one kind look like: the presets their walls and floors are drawn from
+    when a dataset randomises the world (``robot dataset``), and their usual wall height."""
+
+    walls: tuple[str, ...]
+    floors: tuple[str, ...]
+    wall_height_m: tuple[float, float]
+
+
+#: the floor presets of different kinds do not overlap (the camera, 12 cm up and pitched down,
+#: sees mostly floor); wall presets may be shared
+ROOM_KIND_PALETTES: dict[str, KindPalette] = {
+    "corridor": KindPalette(("plaster", "paint_grey", "paint_green", "brick"),
+                            ("linoleum", "linoleum_grey", "linoleum_blue"), (1.8, 2.4)),
+    "office": KindPalette(("paint_blue", "paint_yellow", "paint_green", "plaster"),
+                          ("carpet", "carpet_blue", "carpet_tiles", "wood"), (1.4, 2.0)),
+    "hall": KindPalette(("plaster", "stone", "paint_white"),
+                        ("tiles", "marble", "tiles_dark"), (2.0, 3.0)),
+    "lab": KindPalette(("paint_white", "wall_tiles", "plaster"),
+                       ("epoxy", "epoxy_white", "concrete"), (1.6, 2.2)),
+    "storage": KindPalette(("brick", "block", "paint_grey"),
+                           ("planks_rough", "asphalt"), (1.8, 2.6)),
 }
 
 #: colour of an obstacle whose table gives none, by class
@@ -176,6 +253,9 @@ class Room:
     wall_height_m: float = 1.5
     wall_texture: str = "plaster"
     floor_texture: str = "concrete"
+    #: the kind of room (:data:`ROOM_KINDS`), the place class a dataset labels it with;
+    #: ``None`` when the world file gives none (such rooms cannot go into a dataset)
+    kind: str | None = None
 
     def contains(self, x: float, y: float, margin_m: float = 0.0) -> bool:
         """True if (x, y) lies inside the footprint shrunk by ``margin_m`` (boundary included)."""
@@ -403,10 +483,21 @@ class WorldSpec:
     lighting: tuple[LightChange, ...] = ()
     description: str = ""
     file: str = "<memory>"
+    #: texture presets of this world beyond :data:`TEXTURES` (name, preset), looked up first
+    #: by the MJCF builder; a dataset's randomised variants of a world put their recoloured
+    #: presets here. World files cannot set it.
+    extra_textures: tuple[tuple[str, TexturePreset], ...] = ()
     walls: tuple[Wall, ...] = field(default=(), init=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "walls", build_walls(self.rooms, self.doors))
+
+    def texture(self, name: str) -> TexturePreset:
+        """The preset called ``name``: this world's :attr:`extra_textures` first, then :data:`TEXTURES`."""
+        for extra, preset in self.extra_textures:
+            if extra == name:
+                return preset
+        return TEXTURES[name]
 
     def room_at(self, x: float, y: float) -> str | None:
         """Name of the room containing (x, y) (the first in file order on a shared wall)."""
@@ -773,7 +864,7 @@ def _range_text(lo: float, hi: float, lo_open: bool) -> str:
 
 
 _TOP_KEYS = ("name", "description", "rooms", "doors", "path", "obstacles", "lighting", "start", "goal")
-_ROOM_KEYS = ("name", "footprint", "wall_height_m", "wall_texture", "floor_texture")
+_ROOM_KEYS = ("name", "footprint", "wall_height_m", "wall_texture", "floor_texture", "kind")
 _DOOR_KEYS = ("between", "at", "width_m")
 _PATH_KEYS = ("points", "width_m", "colour")
 _OBSTACLE_COMMON = ("name", "class", "shape", "at", "yaw_deg", "colour",
@@ -814,6 +905,7 @@ def parse_world(data: Mapping[str, Any], file: str = "<memory>") -> WorldSpec:
             wall_height_m=t.number("wall_height_m", 0.1, 10.0, 1.5),
             wall_texture=t.string("wall_texture", "plaster", TEXTURES),
             floor_texture=t.string("floor_texture", "concrete", TEXTURES),
+            kind=t.string("kind", choices=ROOM_KINDS) if "kind" in t.data else None,
         ))
     for j, b in enumerate(rooms):
         for a in rooms[:j]:

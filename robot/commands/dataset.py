@@ -1,0 +1,92 @@
+"""``robot dataset --out DIR``: render labelled frames from the simulated worlds
+(robot-dataset/1, ``docs/datasets.md``) for ``robot train``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from robot.errors import UsageError
+
+
+def _names(flag: str, text: str) -> list[str]:
+    items = [s.strip() for s in text.split(",")]
+    if any(not s for s in items):
+        raise UsageError(f"`{flag}` must be comma-separated names without empty entries; got {text!r}")
+    return items
+
+
+def _seeds(text: str) -> list[int]:
+    """``0,1,2`` or a range ``0-9``."""
+    seeds: list[int] = []
+    for part in _names("--seeds", text):
+        lo, sep, hi = part.partition("-")
+        try:
+            if sep:
+                a, b = int(lo), int(hi)
+                if b < a or b - a > 10_000:
+                    raise ValueError
+                seeds.extend(range(a, b + 1))
+            else:
+                seeds.append(int(part))
+        except ValueError:
+            raise UsageError(f"`--seeds` must be non-negative integers or ranges like 0-9, comma-separated; got {text!r}") from None
+    if any(s < 0 for s in seeds):
+        raise UsageError(f"`--seeds` must be non-negative; got {text!r}")
+    return seeds
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("dataset", help="render a labelled dataset from the simulated worlds (robot-dataset/1)")
+    p.add_argument("--out", type=Path, required=True, help="folder to write (missing or empty)")
+    p.add_argument("--worlds", default=None,
+                   help="comma-separated bundled world names or .toml files (default: every bundled world)")
+    p.add_argument("--frames-per-world", type=int, default=300,
+                   help="frames per world, spread evenly over the seeds (default 300)")
+    p.add_argument("--seeds", default="0,1,2", help="episode seeds, comma-separated or a range 0-9 (default 0,1,2)")
+    p.add_argument("--split-test", default=None,
+                   help="comma-separated worlds held out for testing (default: office_c,atrium); never trained on")
+    p.add_argument("--split-val", default=None, help="comma-separated worlds for validation (default: lab_b)")
+    p.add_argument("--augment", type=float, default=0.4,
+                   help="fraction of frames given paper 000's augmentations (default 0.4)")
+    p.add_argument("--height-jitter-m", type=float, default=0.01,
+                   help="camera height offset per frame, at most, m (default 0.01)")
+    p.add_argument("--pitch-jitter-deg", type=float, default=2.0,
+                   help="camera pitch offset per frame, at most, degrees (default 2; a calibrated mount: 0.25)")
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from drivers.sim.world import WorldError, bundled_worlds
+    from robot.learn.dataset import make_plan, prepare_out, write_dataset
+
+    worlds = _names("--worlds", args.worlds) if args.worlds is not None else bundled_worlds()
+    test = _names("--split-test", args.split_test) if args.split_test is not None else None
+    val = _names("--split-val", args.split_val) if args.split_val else ([] if args.split_val == "" else None)
+    plan = make_plan(
+        worlds, _seeds(args.seeds), args.frames_per_world, test, val, args.augment,
+        height_jitter_m=args.height_jitter_m, pitch_jitter_deg=args.pitch_jitter_deg,
+    )
+    prepare_out(args.out, args.overwrite)
+    tty = sys.stderr.isatty()
+
+    def progress(episode: str, done: int, total: int) -> None:
+        if tty and (done % 25 == 0 or done == total):
+            print(f"\r{episode}: {done}/{total} frames", end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+    try:
+        summary = write_dataset(args.out, plan, progress=progress)
+    except WorldError as exc:
+        raise UsageError(str(exc)) from None
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        c = summary["counts"]
+        print(f"wrote {summary['frames']} frames ({c['train']} train, {c['val']} val, {c['test']} test; "
+              f"{summary['objects']} objects) to {summary['out']} in {summary['seconds']} s "
+              f"({summary['frames_per_s']} frames/s, {summary['bytes'] / 1e6:.1f} MB)")
+    return 0

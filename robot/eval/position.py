@@ -1,0 +1,130 @@
+"""``robot eval position``: paper 002's Table 3 on the test split: the mean error in X (forward)
+and Y (left) in cm of the MLP (``models/position.onnx`` through onnxruntime) and of the
+mathematical solution (the box's bottom-centre on the ground plane of the nominal camera).
+
+Both are scored on the same boxes: the test split's object boxes not cut by the left, right or
+bottom border, from frames not moved by a geometric augmentation (:mod:`robot.learn.position`).
+Beside Table 3 it reports how the camera's height and pitch jitter (the dataset's per-frame
+camera against the nominal one) affect each: the errors on the frames with the smallest and the
+largest pitch deviation (halves split at the median), and the mathematical solution given the
+true per-frame camera (``geometric_true_camera``), which separates what the jitter costs from
+what the box-bottom-is-the-contact assumption costs.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.errors import UsageError
+from robot.geometry import GroundPlane, PinholeCamera
+
+
+def geometric_for(source: dict[str, Any], args: argparse.Namespace) -> GroundPlane:
+    """The nominal camera over the floor: the dataset's (robot-dataset/1), or for a CSV the
+    configured robot's (``robot.app.ground_plane``; ``args.config`` if given)."""
+    cam = source.get("camera") or {}
+    if source.get("format") == "csv" or not cam:
+        from robot.app import ground_plane
+        from robot.config import load_config
+
+        return ground_plane(load_config(getattr(args, "config", None)))
+    try:
+        camera = PinholeCamera(int(cam["width"]), int(cam["height"]), float(cam["fx"]), float(cam["fy"]),
+                               float(cam["cx"]), float(cam["cy"]))
+        return GroundPlane(camera, float(cam["height_m"]), float(cam["pitch_deg"]), float(cam.get("x_m", 0.0)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UsageError(f"{source.get('path')}/dataset.json: `camera` needs width, height, fx, fy, cx, cy, height_m, "
+                         f"pitch_deg (x_m optional); {type(exc).__name__}: {exc}") from None
+
+
+def _to_camera(boxes: np.ndarray, size: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """Boxes measured in images of ``size`` rescaled to the camera's image size."""
+    scale = np.column_stack([camera.width_px / size[:, 0], camera.height_px / size[:, 1]])
+    return boxes * np.tile(scale, 2)
+
+
+def _errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    err = np.abs(pred - truth) * 100.0
+    ok = np.isfinite(err).all(axis=1)
+    return {
+        "mean_err_x_cm": round(float(err[ok, 0].mean()), 3) if ok.any() else float("nan"),
+        "mean_err_y_cm": round(float(err[ok, 1].mean()), 3) if ok.any() else float("nan"),
+        "scored": int(ok.sum()),
+    }
+
+
+def score(samples: Any, mlp: Any, ground: GroundPlane) -> dict[str, Any]:
+    """Table 3 on ``samples`` (:class:`robot.learn.position.Samples`) for the onnxruntime MLP
+    ``mlp`` (:class:`robot.inference.OnnxModel`) and the mathematical solution on ``ground``."""
+    from robot.perception.position import geometric_position
+
+    pred_mlp = mlp.run(samples.features())[0].astype(np.float64)
+    boxes = _to_camera(samples.boxes, samples.size, ground.camera)
+    pred_geo, _ = geometric_position(boxes, ground)
+    result: dict[str, Any] = {
+        "samples": len(samples),
+        "mlp": _errors(pred_mlp, samples.floor),
+        "geometric": _errors(pred_geo, samples.floor),
+    }
+    known = np.isfinite(samples.cam_height_m) & np.isfinite(samples.cam_pitch_deg)
+    if known.any():
+        true_geo = np.full_like(pred_geo, np.nan)
+        for i in np.flatnonzero(known):
+            g = GroundPlane(ground.camera, float(samples.cam_height_m[i]), float(samples.cam_pitch_deg[i]), ground.x_offset_m)
+            true_geo[i] = geometric_position(boxes[i : i + 1], g)[0][0]
+        result["geometric_true_camera"] = _errors(true_geo[known], samples.floor[known])
+        dp = np.abs(samples.cam_pitch_deg - ground.pitch_deg)
+        dh = np.abs(samples.cam_height_m - ground.height_m)
+        cut = float(np.median(dp[known]))
+        low, high = known & (dp <= cut), known & (dp > cut)
+        result["jitter"] = {
+            "pitch_dev_deg": {"mean": round(float(dp[known].mean()), 3), "max": round(float(dp[known].max()), 3),
+                              "median": round(cut, 3)},
+            "height_dev_cm": {"mean": round(float(dh[known].mean()) * 100, 3), "max": round(float(dh[known].max()) * 100, 3)},
+            "small_pitch_dev": {"mlp": _errors(pred_mlp[low], samples.floor[low]),
+                                "geometric": _errors(pred_geo[low], samples.floor[low])},
+            "large_pitch_dev": {"mlp": _errors(pred_mlp[high], samples.floor[high]),
+                                "geometric": _errors(pred_geo[high], samples.floor[high])},
+        }
+    return result
+
+
+def evaluate(args: argparse.Namespace) -> dict[str, Any]:
+    from robot.inference import MODELS_DIR, OnnxModel
+    from robot.learn.position import RANGE_X_M, RANGE_Y_M, load_samples
+
+    if args.data is None:
+        raise UsageError("`robot eval position` needs --data DIR (a robot dataset) or --data FILE.csv")
+    path = Path(args.model) if args.model is not None else MODELS_DIR / "position.onnx"
+    mlp = OnnxModel(path, threads=1)
+    rng = mlp.card.preprocess.get("output_range", {})
+    ranges = (tuple(rng.get("x_m", RANGE_X_M)), tuple(rng.get("y_m", RANGE_Y_M)))
+    splits, source = load_samples(args.data, seed=int(getattr(args, "seed", 0) or 0), ranges=ranges)
+    test = splits["test"]
+    if not len(test):
+        raise UsageError(f"{args.data}: the test split has no object boxes not cut by the border")
+    result = {"model": str(path), "data": str(args.data), "split": "test", **score(test, mlp, geometric_for(source, args)),
+              "dropped": test.dropped}
+    return result
+
+
+def format_result(result: dict[str, Any]) -> str:
+    rows = [f"position on {result['data']} ({result['split']} split, {result['samples']} boxes; paper 002 Table 3)",
+            f"  {'model':<24} {'X err cm':>9} {'Y err cm':>9}"]
+    names = [("MLP", "mlp"), ("mathematical solution", "geometric"), ("  with the true camera", "geometric_true_camera")]
+    for label, key in names:
+        if key in result:
+            rows.append(f"  {label:<24} {result[key]['mean_err_x_cm']:>9.2f} {result[key]['mean_err_y_cm']:>9.2f}")
+    jitter = result.get("jitter")
+    if jitter:
+        rows.append(f"  camera jitter: pitch {jitter['pitch_dev_deg']['mean']:.2f} deg mean, height "
+                    f"{jitter['height_dev_cm']['mean']:.2f} cm mean")
+        for half in ("small_pitch_dev", "large_pitch_dev"):
+            j = jitter[half]
+            rows.append(f"    {half.replace('_', ' '):<20} MLP {j['mlp']['mean_err_x_cm']:.2f}/{j['mlp']['mean_err_y_cm']:.2f}"
+                        f"  mathematical {j['geometric']['mean_err_x_cm']:.2f}/{j['geometric']['mean_err_y_cm']:.2f} cm")
+    return "\n".join(rows)

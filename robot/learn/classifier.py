@@ -1,0 +1,380 @@
+"""``robot train classifier``: paper 001's LeNet-5 on obstacle crops.
+
+LeNet-5 (paper 001 Fig. 5, LeCun et al.): 32x32 RGB input, 5x5 convolution with 6 filters,
+2x2 max pooling (paper 001 uses max pooling), 5x5 convolution with 16 filters, 2x2 max pooling,
+fully connected 120 -> 84 -> classes, ReLU activations; Adam (learning rate 0.001),
+class-weighted cross-entropy (the classes are unbalanced). The exported graph ends in a softmax.
+
+The crops (:func:`robot.perception.classify.crop_box`): a square centred on the box, the box's
+longer side plus ``margin`` (default 0.15) of it on every side, border pixels repeated outside
+the image, resampled to 32x32.
+
+Data (``--data``):
+
+* a rendered dataset (robot-dataset/1): the classes are ``dataset.json``'s
+  ``obstacle_classes`` plus ``background``. Every object box of a frame at least ``--min-box``
+  pixels on its shorter side, with at least ``--min-pixels`` object pixels in view (and
+  ``--min-visible`` of its silhouette, off by default) gives one crop (in the train
+  split also a second one from a box jittered by up to 10 % of its size, as a detector's boxes
+  are); every frame gives ``--background`` crops of places with (almost) no obstacle pixel in
+  the label image, sized like the object boxes. Trains on ``train``, keeps the epoch with the
+  best ``val`` balanced accuracy, reports ``test`` (held-out worlds).
+* one folder per class of real crops (each image one crop, margin included: it is squared
+  with repeated borders and resized): holds out ``--holdout`` of each class (seeded,
+  stratified), trains on the rest, reports the held-out part.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.errors import UsageError
+from robot.learn.folders import (
+    ClassFolder,
+    frame_image,
+    is_rendered_dataset,
+    open_class_folder,
+    read_labels,
+    read_meta,
+    read_rgb,
+    rendered_frames,
+    stratified_split,
+)
+from robot.perception.classify import BACKGROUND, classifier_input, crop_box
+
+#: input side of LeNet-5
+SIZE = 32
+#: background crops whose label image holds more than this fraction of obstacle pixels are redrawn
+BACKGROUND_MAX_OBSTACLE = 0.02
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--epochs", type=int, default=60, help="passes over the training crops (default 60)")
+    p.add_argument("--batch-size", type=int, default=128, help="default 128")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 0.001)")
+    p.add_argument("--margin", type=float, default=0.15, help="crop margin, fraction of the box's longer side (default 0.15)")
+    p.add_argument("--min-box", type=int, default=8, help="rendered data: shortest box side in pixels to use it (default 8)")
+    p.add_argument("--min-pixels", type=int, default=60, help="rendered data: least visible pixels of an object (default 60)")
+    p.add_argument("--min-visible", type=float, default=0.0, help="rendered data: least visible fraction of an object (default 0)")
+    p.add_argument("--background", type=int, default=1, help="rendered data: background crops per frame (default 1)")
+    p.add_argument("--holdout", type=float, default=0.2, help="class folders: held-out fraction per class (default 0.2)")
+
+
+# -- data ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class Crops:
+    """Crops (N, 32, 32, 3) uint8 and their labels (N,)."""
+
+    images: np.ndarray
+    labels: np.ndarray
+    sources: list[str]
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def _stack(images: list[np.ndarray]) -> np.ndarray:
+    return np.stack(images) if images else np.zeros((0, SIZE, SIZE, 3), np.uint8)
+
+
+def _usable(obj: dict[str, Any], min_box: int, min_pixels: int, min_visible: float) -> bool:
+    x0, y0, x1, y1 = obj["bbox"]
+    return (
+        min(x1 - x0, y1 - y0) >= min_box
+        and int(obj.get("pixels", min_pixels)) >= min_pixels
+        and float(obj.get("visible", 1.0)) >= min_visible
+    )
+
+
+def _background_box(
+    rng: np.random.Generator, labels: np.ndarray, obstacle_ids: np.ndarray, sides: list[float]
+) -> tuple[float, float, float, float] | None:
+    """A square box whose pixels are (almost) free of obstacles, or None after 20 draws."""
+    h, w = labels.shape
+    for _ in range(20):
+        side = float(rng.choice(sides)) if sides else float(rng.uniform(16, min(h, w) / 2))
+        side = float(np.clip(side * rng.uniform(0.8, 1.25), 8, min(h, w) - 1))
+        x0 = float(rng.uniform(0, w - side))
+        y0 = float(rng.uniform(0, h - side))
+        patch = labels[int(y0) : int(y0 + side), int(x0) : int(x0 + side)]
+        if patch.size and np.isin(patch, obstacle_ids).mean() <= BACKGROUND_MAX_OBSTACLE:
+            return (x0, y0, x0 + side, y0 + side)
+    return None
+
+
+def _jitter(rng: np.random.Generator, bbox: list[float], shape: tuple[int, int]) -> tuple[float, float, float, float]:
+    x0, y0, x1, y1 = (float(v) for v in bbox)
+    w, h = x1 - x0, y1 - y0
+    dx0, dy0, dx1, dy1 = rng.uniform(-0.1, 0.1, 4) * np.array([w, h, w, h])
+    nx0, ny0 = max(0.0, x0 + dx0), max(0.0, y0 + dy0)
+    nx1, ny1 = min(float(shape[1]), x1 + dx1), min(float(shape[0]), y1 + dy1)
+    return (nx0, ny0, nx1, ny1) if nx1 - nx0 >= 2 and ny1 - ny0 >= 2 else (x0, y0, x1, y1)
+
+
+def rendered_crops(
+    root: Path,
+    split: str,
+    meta: dict[str, Any],
+    classes: tuple[str, ...],
+    *,
+    margin: float,
+    min_box: int,
+    min_pixels: int,
+    min_visible: float,
+    background: int,
+    jitter: bool,
+    seed: int,
+) -> Crops:
+    index = {name: i for i, name in enumerate(classes)}
+    label_ids = meta.get("labels") or {}
+    obstacle_ids = np.asarray([label_ids[c] for c in classes if c != BACKGROUND and c in label_ids], np.uint8)
+    if background and len(obstacle_ids) != len(classes) - 1:
+        missing = [c for c in classes if c != BACKGROUND and c not in label_ids]
+        raise UsageError(f"{root / 'dataset.json'}: `labels` has no id for obstacle class(es) {missing}")
+    images, labels, sources = [], [], []
+    sides: list[float] = []
+    for n, (folder, record) in enumerate(rendered_frames(root, split)):
+        objects = [o for o in record.get("objects") or () if _usable(o, min_box, min_pixels, min_visible)]
+        if not objects and not background:
+            continue
+        rng = np.random.default_rng([seed, zlib.crc32(split.encode()), n])
+        path = frame_image(folder, record)
+        rgb = read_rgb(path)
+        for obj in objects:
+            if obj["class"] not in index:
+                raise UsageError(f"{folder / 'index.jsonl'}: frame {record['frame']}: class {obj['class']!r} is not one of {list(classes)}")
+            boxes = [obj["bbox"], _jitter(rng, obj["bbox"], rgb.shape[:2])] if jitter else [obj["bbox"]]
+            for box in boxes:
+                images.append(crop_box(rgb, box, margin=margin, size=SIZE))
+                labels.append(index[obj["class"]])
+                sources.append(f"{path}:{obj['class']}")
+            x0, y0, x1, y1 = obj["bbox"]
+            sides.append(max(x1 - x0, y1 - y0) * (1 + 2 * margin))
+            del sides[:-500]
+        if background:
+            label_image = read_labels(frame_image(folder, record, "labels"))
+            for _ in range(background):
+                box = _background_box(rng, label_image, obstacle_ids, sides)
+                if box is not None:
+                    images.append(crop_box(rgb, box, margin=0.0, size=SIZE))
+                    labels.append(index[BACKGROUND])
+                    sources.append(f"{path}:{BACKGROUND}")
+    return Crops(_stack(images), np.asarray(labels, np.int64), sources)
+
+
+def folder_crops(folder: ClassFolder, indices: np.ndarray) -> Crops:
+    images = []
+    for i in indices:
+        rgb = read_rgb(folder.paths[i])
+        images.append(crop_box(rgb, (0, 0, rgb.shape[1], rgb.shape[0]), margin=0.0, size=SIZE))
+    return Crops(_stack(images), folder.labels[indices].copy(), [str(folder.paths[i]) for i in indices])
+
+
+@dataclass
+class CropData:
+    classes: tuple[str, ...]
+    splits: dict[str, Crops]
+    dataset: dict[str, Any]
+    report: str
+
+
+def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
+    root = Path(root)
+    if is_rendered_dataset(root):
+        meta = read_meta(root)
+        obstacle_classes = tuple(meta.get("obstacle_classes") or ())
+        if not obstacle_classes:
+            raise UsageError(f"{root / 'dataset.json'}: `obstacle_classes` is empty")
+        classes = (*obstacle_classes, BACKGROUND) if args.background else obstacle_classes
+        splits = {
+            split: rendered_crops(
+                root, split, meta, classes, margin=args.margin, min_box=args.min_box, min_pixels=args.min_pixels,
+                min_visible=args.min_visible,
+                background=args.background, jitter=split == "train", seed=args.seed,
+            )
+            for split in ("train", "val", "test")
+        }  # fmt: skip
+        for name, part in splits.items():
+            if not len(part):
+                raise UsageError(f"--data {root}: the {name} split gives no crops (--min-box {args.min_box}, --min-pixels {args.min_pixels}, --min-visible {args.min_visible})")
+        dataset = {
+            "layout": "robot-dataset/1",
+            "path": str(root),
+            "hash": meta.get("hash"),
+            "worlds": meta.get("splits", {}),
+            "crops": {name: _counts(part, classes) for name, part in splits.items()},
+            "selection": {
+                "min_box_px": args.min_box, "min_pixels": args.min_pixels, "min_visible": args.min_visible,
+                "background_per_frame": args.background,
+            },  # fmt: skip
+        }
+        return CropData(classes, splits, dataset, "test")
+    folder = open_class_folder(root)
+    kept, held = stratified_split(folder.labels, args.holdout, args.seed)
+    dataset = {
+        "layout": "class-folders",
+        "path": str(root),
+        "hash": folder.hash(),
+        "images": folder.counts(),
+        "holdout": args.holdout,
+        "holdout_seed": args.seed,
+        "crops": {"train": len(kept), "held-out": len(held)},
+    }
+    return CropData(folder.classes, {"train": folder_crops(folder, kept), "held-out": folder_crops(folder, held)}, dataset, "held-out")
+
+
+def _counts(part: Crops, classes: tuple[str, ...]) -> dict[str, int]:
+    return {c: int(np.sum(part.labels == i)) for i, c in enumerate(classes)}
+
+
+# -- the network --------------------------------------------------------------------------------
+
+
+def build_model(classes: int) -> Any:
+    """LeNet-5 with ReLU and max pooling (logits; the export adds the softmax)."""
+    from torch import nn
+
+    return nn.Sequential(
+        nn.Conv2d(3, 6, 5), nn.ReLU(), nn.MaxPool2d(2),
+        nn.Conv2d(6, 16, 5), nn.ReLU(), nn.MaxPool2d(2),
+        nn.Flatten(),
+        nn.Linear(16 * 5 * 5, 120), nn.ReLU(),
+        nn.Linear(120, 84), nn.ReLU(),
+        nn.Linear(84, classes),
+    )  # fmt: skip
+
+
+def _augment(torch: Any, x: Any, generator: Any) -> Any:
+    """Random horizontal flips and light-level gains on a batch of [0, 1] crops."""
+    n = x.shape[0]
+    flip = torch.rand(n, generator=generator) < 0.5
+    x = torch.where(flip[:, None, None, None], x.flip(3), x)
+    gain = 0.75 + 0.5 * torch.rand(n, 1, 1, 1, generator=generator)
+    return (x * gain).clamp(0.0, 1.0)
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    from robot.learn.common import (
+        count_parameters,
+        export_onnx,
+        finish_card,
+        onnx_specs,
+        require_torch,
+        seed_everything,
+    )
+
+    torch = require_torch()
+    seed_everything(args.seed, args.threads)
+    if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0 or not 0 <= args.margin <= 1 or args.background < 0:
+        raise UsageError(
+            "--epochs and --batch-size must be >= 1, --lr > 0, --margin in [0, 1], --background >= 0; got "
+            f"{args.epochs}, {args.batch_size}, {args.lr}, {args.margin}, {args.background}"
+        )
+    data = load_crop_data(args.data, args)
+    train_part = data.splits["train"]
+    raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2).float() / 255.0
+    mean = raw.mean(dim=(0, 2, 3))
+    std = raw.std(dim=(0, 2, 3)).clamp_min(1e-3)
+    preprocess = {
+        "size": [SIZE, SIZE],
+        "channels": "rgb",
+        "scale": 1.0 / 255.0,
+        "mean": [round(float(v), 6) for v in mean],
+        "std": [round(float(v), 6) for v in std],
+        "layout": "NCHW",
+        "margin": args.margin,
+        "crop": "square on the box centre, side = longer box side * (1 + 2 margin), border replicated",
+    }
+    labels = torch.from_numpy(train_part.labels)
+    counts = torch.bincount(labels, minlength=len(data.classes)).float()
+    weights = torch.where(counts > 0, counts.sum() / (len(data.classes) * counts.clamp_min(1)), torch.zeros_like(counts))
+    model = build_model(len(data.classes))
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
+    # the learning rate decays from --lr to 0 over the epochs (cosine), one step per epoch
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs)
+    loss_fn = torch.nn.CrossEntropyLoss(weight=weights)
+    generator = torch.Generator().manual_seed(args.seed)
+    val = data.splits.get("val")
+    val_x = torch.from_numpy(classifier_input(list(val.images), preprocess)) if val is not None else None
+    m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
+    history: list[dict[str, float]] = []
+    best: tuple[float, int, dict[str, Any]] | None = None
+    for epoch in range(1, args.epochs + 1):
+        model.train()
+        order = torch.randperm(len(labels), generator=generator)
+        total, seen = 0.0, 0
+        for start in range(0, len(order), args.batch_size):
+            batch = order[start : start + args.batch_size]
+            x = (_augment(torch, raw[batch], generator) - m) / s
+            loss = loss_fn(model(x), labels[batch])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * len(batch)
+            seen += len(batch)
+        schedule.step()
+        row = {"epoch": epoch, "loss": round(total / seen, 5)}
+        if val_x is not None:
+            model.eval()
+            with torch.no_grad():
+                predicted = torch.cat([model(val_x[i : i + 1024]).argmax(1) for i in range(0, len(val_x), 1024)]).numpy()
+            present = np.unique(val.labels)
+            row["val_balanced_accuracy"] = round(float(np.mean([np.mean(predicted[val.labels == c] == c) for c in present])), 5)
+            if best is None or row["val_balanced_accuracy"] > best[0]:
+                best = (row["val_balanced_accuracy"], epoch, {k: v.clone() for k, v in model.state_dict().items()})
+        history.append(row)
+        print(f"classifier epoch {epoch}/{args.epochs}: "
+              + ", ".join(f"{k} {v}" for k, v in row.items() if k != "epoch"), file=sys.stderr, flush=True)
+    if best is not None:
+        model.load_state_dict(best[2])
+    exported = torch.nn.Sequential(model, torch.nn.Softmax(dim=1)).eval()
+    report = data.splits[data.report]
+    example = torch.from_numpy(classifier_input(list(report.images[:8]), preprocess))
+    parity = export_onnx(exported, (example,), args.out, input_names=["crop"], output_names=["probabilities"])
+
+    from robot.eval.classifier import score_crops
+    from robot.inference import ModelCard, OnnxModel
+
+    inputs, outputs = onnx_specs(args.out)
+    provisional = ModelCard("classifier", "classifier", inputs, outputs, preprocess=preprocess, classes=data.classes)
+    metrics = {
+        "split": data.report,
+        **score_crops(OnnxModel(args.out, threads=args.threads, card=provisional), report, data.classes),
+    }
+    training = {
+        "optimizer": "Adam",
+        "lr": args.lr,
+        "lr_schedule": "cosine decay to 0 over the epochs",
+        "loss": "class-weighted cross-entropy",
+        "class_weights": [round(float(w), 4) for w in weights],
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "selected_epoch": best[1] if best is not None else args.epochs,
+        "selection": "best val balanced accuracy" if best is not None else "last epoch",
+        "augment": "horizontal flip p=0.5, light gain U(0.75, 1.25); train boxes also jittered by up to 10 %",
+        "seed": args.seed,
+        "threads": args.threads,
+        "history": history,
+    }
+    finish_card(
+        args.out,
+        name="classifier",
+        task="classifier",
+        preprocess=preprocess,
+        classes=data.classes,
+        dataset=data.dataset,
+        training=training,
+        parameters=count_parameters(model),
+        metrics=metrics,
+        parity_max_abs=parity,
+    )
+    return metrics

@@ -1,0 +1,361 @@
+"""``robot train detector``: a compact one-stage obstacle detector for the Pi.
+
+In the spirit of paper 002's GhostNet-YOLOv5s, scaled down to the Pi 4's budget: the input
+is the camera frame resized to 192 x 144 (RGB, [0, 1]); a GhostNet backbone (a stride-2 stem,
+five Ghost bottlenecks with depthwise stride-2 convolutions and squeeze-excitation) reaches
+stride 16, a global-context term is added there, and a one-step FPN brings it back to
+stride 8, where one anchor-free head (FCOS-style) predicts per cell the class logits, the
+centre-ness and the distances to the box's four sides. The graph itself decodes them to boxes
+in input pixels (``boxes``: batch x 432 x 4) and scores (``scores``: batch x 432 x classes,
+sqrt(sigmoid(class) * sigmoid(centre-ness))); the runtime (:mod:`robot.perception.detector`)
+thresholds and runs NMS.
+
+Targets: a cell is positive for a box when its centre lies inside the box and within 1.5
+cells of the box's centre (the cell holding the centre always is); a cell claimed by two boxes
+takes the smaller. Losses: sigmoid focal loss on the classes (alpha 0.25, gamma 2), GIoU on
+the positive cells' boxes weighted by their centre-ness target, BCE on the centre-ness.
+AdamW, one-cycle schedule, horizontal flips. Objects with a side under ``MIN_SIDE_PX`` pixels
+are not taught (nor counted as misses by ``robot eval detector``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from robot.errors import UsageError
+from robot.perception.detector import IOU_THRESHOLD, SCORE_THRESHOLD, preprocess
+
+#: the network's input (width, height)
+INPUT_SIZE = (192, 144)
+STRIDE = 8
+#: an object box with a side below this (camera pixels) is neither taught nor scored (an
+#: "ignore" region in the COCO sense); the renderer already drops objects under 20 pixels
+MIN_SIDE_PX = 6.0
+CENTRE_RADIUS = 1.5
+
+
+# -- data ---------------------------------------------------------------------------------------
+
+
+def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A frame's boxes (M, 4) in camera pixels, class indices (M,) and ignore flags (M,)."""
+    boxes, cls, ignore = [], [], []
+    for obj in record.get("objects", []):
+        name = obj.get("class")
+        if name not in classes:
+            raise UsageError(f"{source}: frame {record.get('frame')!r}: object class {name!r} is not one of the "
+                             f"dataset's obstacle_classes {classes}")
+        x0, y0, x1, y1 = (float(v) for v in obj["bbox"])
+        boxes.append([x0, y0, x1, y1])
+        cls.append(classes.index(name))
+        ignore.append(min(x1 - x0, y1 - y0) < MIN_SIDE_PX)
+    return (np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(cls, np.int64), np.asarray(ignore, bool))
+
+
+def load_split(data: Path, split: str, classes: list[str], limit: int | None = None) -> dict[str, Any]:
+    """Every frame of ``split`` as preprocessed uint8 images (N, H, W, 3 RGB at INPUT_SIZE) with
+    its boxes scaled to the input."""
+    from robot.learn.dataset import open_dataset
+
+    images, boxes, cls, ignore, paths = [], [], [], [], []
+    for rec in open_dataset(data).frames(split):
+        path = rec.rgb_path
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise UsageError(f"{path}: cannot read the frame's image")
+        b, c, ig = gt_objects(rec.raw, classes, str(rec.episode / "index.jsonl"))
+        scale = np.array([INPUT_SIZE[0] / bgr.shape[1], INPUT_SIZE[1] / bgr.shape[0]] * 2, np.float32)
+        tensor = preprocess(bgr, INPUT_SIZE)[0]
+        images.append(np.round(tensor.transpose(1, 2, 0) * 255).astype(np.uint8))
+        boxes.append(b * scale)
+        cls.append(c)
+        ignore.append(ig)
+        paths.append(path)
+        if limit is not None and len(images) >= limit:
+            break
+    return {"images": np.stack(images) if images else np.zeros((0, INPUT_SIZE[1], INPUT_SIZE[0], 3), np.uint8),
+            "boxes": boxes, "classes": cls, "ignore": ignore, "paths": paths}
+
+
+# -- the network --------------------------------------------------------------------------------
+
+
+def build_detector(num_classes: int) -> Any:
+    import torch
+    from torch import nn
+    from torch.nn import functional as F
+
+    def conv_bn(cin: int, cout: int, k: int = 1, s: int = 1, groups: int = 1, act: bool = True) -> nn.Sequential:
+        layers: list[nn.Module] = [nn.Conv2d(cin, cout, k, s, k // 2, groups=groups, bias=False), nn.BatchNorm2d(cout)]
+        if act:
+            layers.append(nn.ReLU(inplace=True))
+        return nn.Sequential(*layers)
+
+    class Ghost(nn.Module):
+        """GhostNet's module: half the channels from a 1x1 conv, the other half cheap depthwise 3x3."""
+
+        def __init__(self, cin: int, cout: int, act: bool = True) -> None:
+            super().__init__()
+            half = math.ceil(cout / 2)
+            self.primary = conv_bn(cin, half, 1, act=act)
+            self.cheap = conv_bn(half, half, 3, groups=half, act=act)
+            self.cout = cout
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            y = self.primary(x)
+            return torch.cat([y, self.cheap(y)], 1)[:, : self.cout]
+
+    class SqueezeExcite(nn.Module):
+        def __init__(self, ch: int) -> None:
+            super().__init__()
+            self.reduce = nn.Conv2d(ch, max(8, ch // 4), 1)
+            self.expand = nn.Conv2d(max(8, ch // 4), ch, 1)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            w = F.adaptive_avg_pool2d(x, 1)
+            return x * F.hardsigmoid(self.expand(F.relu(self.reduce(w))))
+
+    class GhostBottleneck(nn.Module):
+        def __init__(self, cin: int, mid: int, cout: int, k: int = 3, s: int = 1, se: bool = False) -> None:
+            super().__init__()
+            layers: list[nn.Module] = [Ghost(cin, mid)]
+            if s > 1:
+                layers.append(conv_bn(mid, mid, k, s, groups=mid, act=False))
+            if se:
+                layers.append(SqueezeExcite(mid))
+            layers.append(Ghost(mid, cout, act=False))
+            self.body = nn.Sequential(*layers)
+            self.short = (nn.Identity() if s == 1 and cin == cout else
+                          nn.Sequential(conv_bn(cin, cin, k, s, groups=cin, act=False), conv_bn(cin, cout, 1, act=False)))
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.body(x) + self.short(x)
+
+    class GhostDetector(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.stem = conv_bn(3, 16, 3, 2)                                   # /2
+            self.c3 = nn.Sequential(GhostBottleneck(16, 32, 24, 3, 2),          # /4
+                                    GhostBottleneck(24, 64, 32, 3, 1),
+                                    GhostBottleneck(32, 96, 48, 5, 2, se=True))  # /8
+            self.c4 = nn.Sequential(GhostBottleneck(48, 144, 64, 5, 2, se=True),  # /16
+                                    GhostBottleneck(64, 192, 96, 5, 1, se=True))
+            self.context = conv_bn(96, 96, 1)
+            self.lat4 = conv_bn(96, 64, 1)
+            self.lat3 = conv_bn(48, 64, 1)
+            self.fuse = nn.Sequential(conv_bn(64, 64, 3, groups=64), conv_bn(64, 64, 1),
+                                      conv_bn(64, 64, 3, groups=64), conv_bn(64, 64, 1))
+            self.cls = nn.Conv2d(64, num_classes, 1)
+            self.reg = nn.Conv2d(64, 4, 1)
+            self.ctr = nn.Conv2d(64, 1, 1)
+            nn.init.constant_(self.cls.bias, -math.log(99.0))  # prior 0.01 (focal loss)
+            w, h = INPUT_SIZE[0] // STRIDE, INPUT_SIZE[1] // STRIDE
+            ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+            centres = torch.stack([xs, ys], -1).reshape(-1, 2).float() * STRIDE + STRIDE / 2
+            self.register_buffer("centres", centres)
+
+        def raw(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            c3 = self.c3(self.stem(x))
+            c4 = self.c4(c3)
+            c4 = c4 + self.context(F.adaptive_avg_pool2d(c4, 1))
+            p3 = self.lat3(c3) + F.interpolate(self.lat4(c4), size=c3.shape[-2:], mode="nearest")
+            f = self.fuse(p3)
+            flat = lambda t: t.flatten(2).transpose(1, 2)  # noqa: E731 -- (N, C, H, W) -> (N, HW, C)
+            ltrb = F.softplus(flat(self.reg(f))) * STRIDE
+            return flat(self.cls(f)), ltrb, flat(self.ctr(f))[..., 0]
+
+        def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            cls, ltrb, ctr = self.raw(x)
+            c = self.centres
+            boxes = torch.stack([c[:, 0] - ltrb[..., 0], c[:, 1] - ltrb[..., 1],
+                                 c[:, 0] + ltrb[..., 2], c[:, 1] + ltrb[..., 3]], -1)
+            scores = torch.sqrt(torch.sigmoid(cls) * torch.sigmoid(ctr)[..., None])
+            return boxes, scores
+
+    return GhostDetector()
+
+
+def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell the index of the box it learns (-1: background) and its class (-1)."""
+    n = len(centres)
+    if not len(boxes):
+        return np.full(n, -1), np.full(n, -1)
+    cx, cy = centres[:, 0:1], centres[:, 1:2]
+    bx, by = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
+    inside = (cx > boxes[:, 0]) & (cx < boxes[:, 2]) & (cy > boxes[:, 1]) & (cy < boxes[:, 3])
+    r = CENTRE_RADIUS * STRIDE
+    near = (np.abs(cx - bx) < r) & (np.abs(cy - by) < r)
+    positive = inside & near
+    # the cell holding the box's centre always learns it (tiny boxes)
+    w = INPUT_SIZE[0] // STRIDE
+    col = np.clip((bx // STRIDE).astype(int), 0, w - 1)
+    row = np.clip((by // STRIDE).astype(int), 0, INPUT_SIZE[1] // STRIDE - 1)
+    positive[row * w + col, np.arange(len(boxes))] = True
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    cost = np.where(positive, area[None, :], np.inf)
+    best = np.argmin(cost, axis=1)
+    index = np.where(np.isfinite(cost[np.arange(n), best]), best, -1)
+    return index, np.where(index >= 0, classes[np.maximum(index, 0)], -1)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--epochs", type=int, default=60, help="training epochs (default 60)")
+    parser.add_argument("--batch", type=int, default=32, help="batch size (default 32)")
+    parser.add_argument("--lr", type=float, default=0.003, help="AdamW peak learning rate (default 0.003)")
+    parser.add_argument("--limit", type=int, default=None, help="use at most this many frames per split (quick runs)")
+
+
+def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], classes: list[np.ndarray],
+                   ignore: list[np.ndarray], flips: np.ndarray, num_classes: int) -> tuple[Any, Any, Any]:
+    """Class targets (B, A, C), box targets (B, A, 4) and the positive mask (B, A)."""
+    cls_t = np.zeros((len(boxes), len(centres), num_classes), np.float32)
+    box_t = np.zeros((len(boxes), len(centres), 4), np.float32)
+    pos = np.zeros((len(boxes), len(centres)), bool)
+    for i, (b, c, ig) in enumerate(zip(boxes, classes, ignore, strict=True)):
+        b, c = b[~ig], c[~ig]
+        if flips[i]:
+            b = np.column_stack([INPUT_SIZE[0] - b[:, 2], b[:, 1], INPUT_SIZE[0] - b[:, 0], b[:, 3]])
+        index, label = assign(centres, b, c)
+        mask = index >= 0
+        pos[i] = mask
+        cls_t[i, mask, label[mask]] = 1.0
+        box_t[i, mask] = b[index[mask]]
+    return torch.from_numpy(cls_t), torch.from_numpy(box_t), torch.from_numpy(pos)
+
+
+def focal_loss(torch: Any, logits: Any, targets: Any, alpha: float = 0.25, gamma: float = 2.0) -> Any:
+    """Sigmoid focal loss (Lin et al. 2017), summed."""
+    p = torch.sigmoid(logits)
+    ce = torch.nn.functional.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = p * targets + (1 - p) * (1 - targets)
+    weight = (alpha * targets + (1 - alpha) * (1 - targets)) * (1 - p_t) ** gamma
+    return (weight * ce).sum()
+
+
+def giou(torch: Any, a: Any, b: Any) -> Any:
+    """Generalised IoU of paired boxes (N, 4) x0 y0 x1 y1."""
+    area_a = (a[:, 2] - a[:, 0]).clamp(min=0) * (a[:, 3] - a[:, 1]).clamp(min=0)
+    area_b = (b[:, 2] - b[:, 0]).clamp(min=0) * (b[:, 3] - b[:, 1]).clamp(min=0)
+    lt, rb = torch.maximum(a[:, :2], b[:, :2]), torch.minimum(a[:, 2:], b[:, 2:])
+    inter = (rb - lt).clamp(min=0).prod(1)
+    union = area_a + area_b - inter
+    iou = inter / union.clamp(min=1e-6)
+    hull = (torch.maximum(a[:, 2:], b[:, 2:]) - torch.minimum(a[:, :2], b[:, :2])).clamp(min=0).prod(1)
+    return iou - (hull - union) / hull.clamp(min=1e-6)
+
+
+def centreness(torch: Any, centres: Any, boxes: Any) -> Any:
+    """FCOS's centre-ness of cell centres (N, 2) in their boxes (N, 4)."""
+    left, t = centres[:, 0] - boxes[:, 0], centres[:, 1] - boxes[:, 1]
+    r, b = boxes[:, 2] - centres[:, 0], boxes[:, 3] - centres[:, 1]
+    lr = torch.stack([left, r], 1).clamp(min=1e-3)
+    tb = torch.stack([t, b], 1).clamp(min=1e-3)
+    return torch.sqrt((lr.min(1).values / lr.max(1).values) * (tb.min(1).values / tb.max(1).values))
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    from robot.learn.common import (
+        count_parameters,
+        export_onnx,
+        finish_card,
+        require_torch,
+        seed_everything,
+    )
+
+    torch = require_torch()
+    for flag, value in (("--epochs", args.epochs), ("--batch", args.batch)):
+        if value < 1:
+            raise UsageError(f"{flag} must be at least 1; got {value}")
+    from robot.learn.dataset import index_hash, open_dataset
+
+    meta = open_dataset(args.data).meta
+    classes = list(meta.get("obstacle_classes") or [])
+    if not classes:
+        raise UsageError(f"{args.data}/dataset.json: `obstacle_classes` must list the detector's classes; got {classes!r}")
+    train_set = load_split(args.data, "train", classes, args.limit)
+    val_set = load_split(args.data, "val", classes, args.limit)
+    if len(train_set["images"]) < 2:
+        raise UsageError(f"{args.data}: the train split has {len(train_set['images'])} frames; the detector needs at least 2")
+    seed_everything(args.seed, args.threads)
+    model = build_detector(len(classes))
+    centres_np = model.centres.numpy()
+    optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=5e-4)
+    steps = args.epochs * math.ceil(len(train_set["images"]) / args.batch)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=args.lr, total_steps=steps, pct_start=0.1)
+    rng = np.random.default_rng(args.seed)
+    history = []
+    for _epoch in range(args.epochs):
+        model.train()
+        order = rng.permutation(len(train_set["images"]))
+        total = 0.0
+        for start in range(0, len(order), args.batch):
+            idx = order[start : start + args.batch]
+            flips = rng.random(len(idx)) < 0.5
+            images = train_set["images"][idx]
+            images = np.where(flips[:, None, None, None], images[:, :, ::-1], images)
+            x = torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float() / 255.0
+            cls_t, box_t, pos = _batch_targets(
+                torch, centres_np, [train_set["boxes"][i] for i in idx], [train_set["classes"][i] for i in idx],
+                [train_set["ignore"][i] for i in idx], flips, len(classes))
+            cls, ltrb, ctr = model.raw(x)
+            n_pos = max(1.0, float(pos.sum()))
+            loss = focal_loss(torch, cls, cls_t) / n_pos
+            if pos.any():
+                c = model.centres[None].expand(len(idx), -1, -1)[pos]
+                pred = torch.stack([c[:, 0] - ltrb[pos][:, 0], c[:, 1] - ltrb[pos][:, 1],
+                                    c[:, 0] + ltrb[pos][:, 2], c[:, 1] + ltrb[pos][:, 3]], -1)
+                target_ctr = centreness(torch, c, box_t[pos])
+                loss = loss + ((1 - giou(torch, pred, box_t[pos])) * target_ctr).sum() / target_ctr.sum().clamp(min=1e-6)
+                loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(ctr[pos], target_ctr)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            total += loss.item() * len(idx)
+        history.append(round(total / len(order), 4))
+    model.eval()
+    example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), INPUT_SIZE).repeat(2, axis=0))
+    worst = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["boxes", "scores"])
+
+    from robot.eval.detector import score_split
+    from robot.inference import ModelCard, OnnxModel
+    from robot.learn.common import onnx_specs
+    from robot.perception.detector import Detector
+
+    preprocess_card = {"size": list(INPUT_SIZE), "channels": "rgb", "scale": 1 / 255, "mean": [0, 0, 0], "std": [1, 1, 1],
+                       "layout": "NCHW", "resize": "cv2.INTER_AREA from the BGR frame", "stride": STRIDE,
+                       "boxes": "x0 y0 x1 y1 in input pixels", "scores": "sqrt(sigmoid(class) * sigmoid(centre-ness))",
+                       "score_threshold": SCORE_THRESHOLD, "nms_iou": IOU_THRESHOLD}
+    inputs, outputs = onnx_specs(args.out)
+    card = ModelCard("detector", "detect", inputs, outputs, preprocess=preprocess_card, classes=tuple(classes))
+    metrics: dict[str, Any] = {"train_loss_last": history[-1]}
+    if len(val_set["images"]):
+        val = score_split(Detector(OnnxModel(args.out, threads=1, card=card)), args.data, "val", classes, limit=args.limit)
+        metrics["val"] = {k: val[k] for k in ("map50", "map50_95", "precision", "recall")}
+    test = score_split(Detector(OnnxModel(args.out, threads=1, card=card)), args.data, "test", classes, limit=args.limit)
+    if test["frames"]:
+        metrics.update({k: test[k] for k in ("map50", "map50_95", "precision", "recall", "per_class", "fps", "fps_pi4_estimate")})
+    finish_card(
+        args.out,
+        name="detector",
+        task="detect obstacles (one-stage, anchor-free)",
+        preprocess=preprocess_card,
+        classes=classes,
+        dataset={"path": str(args.data), "format": meta.get("format"), "hash": meta.get("hash") or index_hash(Path(args.data)),
+                 "splits": meta.get("splits", {}), "frames": {"train": len(train_set["images"]), "val": len(val_set["images"])},
+                 "ignored": f"boxes with a side < {MIN_SIDE_PX} px", "limit": args.limit},
+        training={"epochs": args.epochs, "batch": args.batch, "optimiser": "AdamW (weight decay 5e-4)", "lr": args.lr,
+                  "schedule": "one-cycle", "loss": "focal (classes) + centre-ness-weighted GIoU (boxes) + BCE (centre-ness)",
+                  "augment": "horizontal flip", "seed": args.seed, "loss_history": history,
+                  "architecture": "GhostNet backbone to stride 16 + global context, FPN to stride 8, FCOS-style head"},
+        parameters=count_parameters(model),
+        metrics=metrics,
+        parity_max_abs=worst,
+    )
+    return metrics

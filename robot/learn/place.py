@@ -1,0 +1,329 @@
+"""``robot train place``: paper 000's room classifier (section II.B, Fig. 2).
+
+Three blocks: two 3x3 convolutions with 64 filters (stride 1), two 5x5 with 128 (stride 2),
+two 5x5 with 256 (stride 2), ReLU after each, average pooling after each block, then the dense
+layer on the flattened features; Adam with learning rate 0.0005, cross-entropy. The input is
+the whole camera frame shrunk to ``--size`` (default 32x24, area averaging), RGB, normalised
+per channel by the training set's mean and standard deviation. The exported graph ends in a
+softmax: it returns one probability per place class.
+
+Data (``--data``):
+
+* a rendered dataset (robot-dataset/1): the classes are ``dataset.json``'s ``places``; trains
+  on the ``train`` split, keeps the epoch with the best ``val`` accuracy, reports the ``test``
+  split (held-out worlds);
+* one folder per class of real images: holds out ``--holdout`` of each class (seeded,
+  stratified), trains on the rest for ``--epochs``, reports the held-out part.
+
+The module imports no PyTorch at import time (``robot eval place`` uses its loaders).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot.errors import UsageError
+from robot.learn.folders import (
+    ClassFolder,
+    frame_image,
+    is_rendered_dataset,
+    open_class_folder,
+    read_meta,
+    read_rgb,
+    rendered_frames,
+    stratified_split,
+)
+from robot.perception.place import place_input, shrink
+
+#: (W, H) of the committed model's input: 1/10 of the 320x240 camera frame
+DEFAULT_SIZE = (32, 24)
+#: light level (x nominal, ``lighting.level`` of a frame record) bins for the per-lighting figures
+LIGHTING_BINS: tuple[tuple[str, float, float], ...] = (
+    ("dim", 0.0, 0.7),
+    ("nominal", 0.7, 1.3),
+    ("bright", 1.3, float("inf")),
+)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size must be WxH (e.g. 32x24); got {text!r}") from None
+    if not (16 <= w <= 320 and 16 <= h <= 240):
+        raise argparse.ArgumentTypeError(f"--size must be within 16x16..320x240; got {text!r}")
+    return w, h
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--size", type=_size, default=DEFAULT_SIZE, help="input WxH (default 32x24)")
+    p.add_argument("--epochs", type=int, default=12, help="passes over the training images (default 12)")
+    p.add_argument("--batch-size", type=int, default=64, help="default 64")
+    p.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (default 0.0005, paper 000)")
+    p.add_argument("--every", type=int, default=1, help="rendered data: use every Nth training frame (default 1)")
+    p.add_argument("--normalise", choices=("dataset", "image"), default="dataset",
+                   help="per-channel normalisation by the training set's statistics (default) or by each image's own")
+    p.add_argument("--holdout", type=float, default=0.2, help="class folders: held-out fraction per class (default 0.2)")
+
+
+# -- data ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class PlaceImages:
+    """Images (N, H, W, 3) uint8 already at the model's size, labels (N,), and per image the
+    lighting bin (or None) and where it came from."""
+
+    images: np.ndarray
+    labels: np.ndarray
+    lighting: list[str | None]
+    sources: list[str]
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def lighting_bin(record: dict[str, Any]) -> str | None:
+    lighting = record.get("lighting")
+    level = lighting.get("level") if isinstance(lighting, dict) else None
+    if not isinstance(level, int | float):
+        return None
+    for name, low, high in LIGHTING_BINS:
+        if low <= level < high:
+            return name
+    return None
+
+
+def _stack(images: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
+    return np.stack(images) if images else np.zeros((0, size[1], size[0], 3), np.uint8)
+
+
+def rendered_split(root: Path, split: str, classes: tuple[str, ...], size: tuple[int, int], every: int = 1) -> PlaceImages:
+    index = {name: i for i, name in enumerate(classes)}
+    images, labels, lighting, sources = [], [], [], []
+    for n, (folder, record) in enumerate(rendered_frames(root, split)):
+        if n % every:
+            continue
+        place = record.get("place")
+        if place not in index:
+            raise UsageError(
+                f"{folder / 'index.jsonl'}: frame {record['frame']}: place {place!r} is not one of {list(classes)}"
+            )
+        path = frame_image(folder, record)
+        images.append(shrink(read_rgb(path), size))
+        labels.append(index[place])
+        lighting.append(lighting_bin(record))
+        sources.append(str(path))
+    return PlaceImages(_stack(images, size), np.asarray(labels, np.int64), lighting, sources)
+
+
+def folder_part(folder: ClassFolder, indices: np.ndarray, size: tuple[int, int]) -> PlaceImages:
+    images = [shrink(read_rgb(folder.paths[i]), size) for i in indices]
+    return PlaceImages(
+        _stack(images, size), folder.labels[indices].copy(), [None] * len(indices), [str(folder.paths[i]) for i in indices]
+    )
+
+
+@dataclass
+class PlaceData:
+    classes: tuple[str, ...]
+    splits: dict[str, PlaceImages]
+    dataset: dict[str, Any]
+    #: the split the figures are reported on ("test" or "held-out")
+    report: str
+
+
+def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: int, every: int = 1) -> PlaceData:
+    root = Path(root)
+    if is_rendered_dataset(root):
+        meta = read_meta(root)
+        classes = tuple(meta.get("places") or ())
+        if len(classes) < 2:
+            raise UsageError(f"{root / 'dataset.json'}: `places` must list at least two room kinds; got {list(classes)}")
+        splits = {
+            "train": rendered_split(root, "train", classes, size, every),
+            "val": rendered_split(root, "val", classes, size),
+            "test": rendered_split(root, "test", classes, size),
+        }
+        for name, part in splits.items():
+            if not len(part):
+                raise UsageError(f"--data {root}: the {name} split has no frames")
+        dataset = {
+            "layout": "robot-dataset/1",
+            "path": str(root),
+            "hash": meta.get("hash"),
+            "worlds": meta.get("splits", {}),
+            "frames": {name: len(part) for name, part in splits.items()},
+            "train_every": every,
+        }
+        return PlaceData(classes, splits, dataset, "test")
+    folder = open_class_folder(root)
+    kept, held = stratified_split(folder.labels, holdout, seed)
+    dataset = {
+        "layout": "class-folders",
+        "path": str(root),
+        "hash": folder.hash(),
+        "images": folder.counts(),
+        "holdout": holdout,
+        "holdout_seed": seed,
+        "frames": {"train": len(kept), "held-out": len(held)},
+    }
+    return PlaceData(folder.classes, {"train": folder_part(folder, kept, size), "held-out": folder_part(folder, held, size)}, dataset, "held-out")
+
+
+# -- the network --------------------------------------------------------------------------------
+
+
+def build_model(classes: int) -> Any:
+    """Paper 000's localisation network (logits; the export adds the softmax)."""
+    from torch import nn
+
+    return nn.Sequential(
+        nn.Conv2d(3, 64, 3, padding=1), nn.ReLU(),
+        nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(),
+        nn.AvgPool2d(2),
+        nn.Conv2d(64, 128, 5, stride=2, padding=2), nn.ReLU(),
+        nn.Conv2d(128, 128, 5, stride=2, padding=2), nn.ReLU(),
+        nn.AvgPool2d(2, ceil_mode=True),
+        nn.Conv2d(128, 256, 5, stride=2, padding=2), nn.ReLU(),
+        nn.Conv2d(256, 256, 5, stride=2, padding=2), nn.ReLU(),
+        nn.AdaptiveAvgPool2d(1),
+        nn.Flatten(),
+        nn.Linear(256, classes),
+    )  # fmt: skip
+
+
+def _augment(torch: Any, x: Any, generator: Any) -> Any:
+    """Random horizontal flips and light-level gains on a batch of [0, 1] images."""
+    n = x.shape[0]
+    flip = torch.rand(n, generator=generator) < 0.5
+    x = torch.where(flip[:, None, None, None], x.flip(3), x)
+    gain = 0.75 + 0.5 * torch.rand(n, 1, 1, 1, generator=generator)
+    return (x * gain).clamp(0.0, 1.0)
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    from robot.learn.common import (
+        count_parameters,
+        export_onnx,
+        finish_card,
+        require_torch,
+        seed_everything,
+    )
+
+    torch = require_torch()
+    seed_everything(args.seed, args.threads)
+    if args.epochs < 1 or args.batch_size < 1 or args.every < 1 or not args.lr > 0:
+        raise UsageError(
+            f"--epochs, --batch-size and --every must be >= 1 and --lr > 0; got {args.epochs}, {args.batch_size}, "
+            f"{args.every}, {args.lr}"
+        )
+    size = tuple(args.size)
+    data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every)
+    train_part = data.splits["train"]
+    raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2).float() / 255.0
+    if args.normalise == "image":
+        mean, std = torch.zeros(3), torch.ones(3)
+    else:
+        mean = raw.mean(dim=(0, 2, 3))
+        std = raw.std(dim=(0, 2, 3)).clamp_min(1e-3)
+    preprocess = {
+        "size": list(size),
+        "channels": "rgb",
+        "scale": 1.0 / 255.0,
+        "normalise": args.normalise,
+        "mean": [round(float(v), 6) for v in mean],
+        "std": [round(float(v), 6) for v in std],
+        "layout": "NCHW",
+        "resize": "cv2.INTER_AREA, whole frame",
+    }
+    labels = torch.from_numpy(train_part.labels)
+    model = build_model(len(data.classes))
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
+    # the learning rate decays from --lr to 0 over the epochs (cosine), one step per epoch
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs)
+    loss_fn = torch.nn.CrossEntropyLoss()
+    generator = torch.Generator().manual_seed(args.seed)
+    val = data.splits.get("val")
+    val_x = torch.from_numpy(place_input(list(val.images), preprocess)) if val is not None else None
+    m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
+    history: list[dict[str, float]] = []
+    best: tuple[float, int, dict[str, Any]] | None = None
+    for epoch in range(1, args.epochs + 1):
+        model.train()
+        order = torch.randperm(len(labels), generator=generator)
+        total, seen = 0.0, 0
+        for start in range(0, len(order), args.batch_size):
+            batch = order[start : start + args.batch_size]
+            x = _augment(torch, raw[batch], generator)
+            if args.normalise == "image":
+                x = (x - x.mean(dim=(2, 3), keepdim=True)) / x.std(dim=(2, 3), keepdim=True, correction=0).clamp_min(1e-3)
+            x = (x - m) / s
+            loss = loss_fn(model(x), labels[batch])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * len(batch)
+            seen += len(batch)
+        schedule.step()
+        row = {"epoch": epoch, "loss": round(total / seen, 5)}
+        if val_x is not None:
+            model.eval()
+            with torch.no_grad():
+                predicted = torch.cat([model(val_x[i : i + 256]).argmax(1) for i in range(0, len(val_x), 256)])
+            row["val_accuracy"] = round(float((predicted.numpy() == val.labels).mean()), 5)
+            if best is None or row["val_accuracy"] > best[0]:
+                best = (row["val_accuracy"], epoch, {k: v.clone() for k, v in model.state_dict().items()})
+        history.append(row)
+        print(f"place epoch {epoch}/{args.epochs}: "
+              + ", ".join(f"{k} {v}" for k, v in row.items() if k != "epoch"), file=sys.stderr, flush=True)
+    if best is not None:
+        model.load_state_dict(best[2])
+    exported = torch.nn.Sequential(model, torch.nn.Softmax(dim=1)).eval()
+    report = data.splits[data.report]
+    example = torch.from_numpy(place_input(list(report.images[:4]), preprocess))
+    parity = export_onnx(exported, (example,), args.out, input_names=["image"], output_names=["probabilities"])
+
+    from robot.eval.place import score_images
+    from robot.inference import ModelCard, OnnxModel
+    from robot.learn.common import onnx_specs
+
+    inputs, outputs = onnx_specs(args.out)
+    provisional = ModelCard("place", "place", inputs, outputs, preprocess=preprocess, classes=data.classes)
+    metrics = {
+        "split": data.report,
+        **score_images(OnnxModel(args.out, threads=args.threads, card=provisional), report, data.classes),
+    }
+    training = {
+        "optimizer": "Adam",
+        "lr": args.lr,
+        "lr_schedule": "cosine decay to 0 over the epochs",
+        "loss": "cross-entropy",
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "selected_epoch": best[1] if best is not None else args.epochs,
+        "selection": "best val accuracy" if best is not None else "last epoch",
+        "augment": "horizontal flip p=0.5, light gain U(0.75, 1.25)",
+        "seed": args.seed,
+        "threads": args.threads,
+        "history": history,
+    }
+    finish_card(
+        args.out,
+        name="place",
+        task="place",
+        preprocess=preprocess,
+        classes=data.classes,
+        dataset=data.dataset,
+        training=training,
+        parameters=count_parameters(model),
+        metrics=metrics,
+        parity_max_abs=parity,
+    )
+    return metrics

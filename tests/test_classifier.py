@@ -1,0 +1,173 @@
+"""robot train classifier / robot eval classifier / the runtime obstacle classifier, on tiny
+synthetic data (red boxes and blue bins on a floor; tests/test_place.py writes the dataset)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from robot.errors import UsageError
+from robot.inference import OnnxModel, read_card
+from robot.perception.classify import BACKGROUND, crop_box
+from robot.state import Frame
+from tests.test_place import eval_args, train_args, write_fixture_dataset
+
+CLASSES = ("box", "bin", BACKGROUND)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    from robot.learn import classifier
+
+    root = tmp_path_factory.mktemp("classifier")
+    data = write_fixture_dataset(root / "data", {"train": 40, "val": 10, "test": 20}, seed=2)
+    out = root / "classifier.onnx"
+    metrics = classifier.train(train_args("classifier", data, out, "--epochs", "25", "--batch-size", "32", "--background", "2"))
+    return data, out, metrics
+
+
+def test_training_writes_a_checked_model_and_its_card(trained: tuple[Path, Path, dict]) -> None:
+    data, out, metrics = trained
+    card = read_card(out)
+    assert card.task == "classifier" and card.classes == CLASSES
+    assert card.inputs[0].shape == ("batch", 3, 32, 32) and card.outputs[0].shape == ("batch", 3)
+    assert card.preprocess["margin"] == 0.15 and card.preprocess["channels"] == "rgb"
+    assert card.training["onnx_parity_max_abs"] <= 1e-4
+    # LeNet-5: 3*6*25+6 + 6*16*25+16 + 400*120+120 + 120*84+84 + 84*3+3
+    assert card.parameters == 456 + 2416 + 48120 + 10164 + 255
+    crops = card.dataset["crops"]
+    # two crops (exact and jittered box) per train object, one per test object, two backgrounds per frame
+    assert crops["train"]["background"] == 80 and crops["test"]["background"] == 40
+    assert crops["train"]["box"] + crops["train"]["bin"] == 2 * sum(
+        len(json.loads(line)["objects"]) for f in (data / "train").glob("*/index.jsonl") for line in f.read_text().splitlines()
+    )
+    history = card.training["history"]
+    assert history[-1]["loss"] < history[0]["loss"]
+    assert metrics["split"] == "test" and card.metrics == metrics
+    # easy data: far above chance (1/3) on the held-out world
+    assert metrics["accuracy"] >= 0.9 and metrics["precision"] >= 0.85 and metrics["recall"] >= 0.85
+    assert set(metrics["per_class"]) == set(CLASSES)
+    table = metrics["obstacle_vs_background"]
+    assert table["tp"] + table["fn"] == crops["test"]["box"] + crops["test"]["bin"]
+    assert table["fp"] + table["tn"] == crops["test"]["background"]
+
+
+def test_eval_reproduces_the_cards_test_figures(trained: tuple[Path, Path, dict]) -> None:
+    from robot.eval import classifier
+
+    data, out, metrics = trained
+    result = classifier.evaluate(eval_args(data, out))
+    for key in ("precision", "recall", "per_class", "confusion", "obstacle_vs_background", "crops"):
+        assert result[key] == metrics[key]
+    text = classifier.format_result(result)
+    assert "confusion" in text and "Table III" in text and "background" in text
+    json.dumps(result)
+
+
+def test_score_counts_precision_and_recall_per_class() -> None:
+    from robot.eval.classifier import score
+
+    truth = np.array([0, 0, 0, 1, 1, 2, 2, 2])
+    predicted = np.array([0, 0, 1, 1, 1, 2, 2, 0])
+    result = score(predicted, truth, CLASSES)
+    assert result["confusion"]["rows_true_cols_predicted"] == [[2, 1, 0], [0, 2, 0], [1, 0, 2]]
+    assert result["per_class"]["box"] == {"precision": pytest.approx(2 / 3, abs=1e-5), "recall": pytest.approx(2 / 3, abs=1e-5), "support": 3}
+    assert result["per_class"]["bin"]["precision"] == pytest.approx(2 / 3, abs=1e-5)
+    assert result["per_class"]["bin"]["recall"] == 1.0
+    assert result["per_class"][BACKGROUND] == {"precision": 1.0, "recall": pytest.approx(2 / 3, abs=1e-5), "support": 3}
+    assert result["precision"] == pytest.approx((2 / 3 + 2 / 3 + 1) / 3, abs=1e-4)
+    assert result["recall"] == pytest.approx((2 / 3 + 1 + 2 / 3) / 3, abs=1e-4)
+    # obstacle (box or bin) against background: 5 true obstacles, all called obstacles; one background called a box
+    assert result["obstacle_vs_background"] == {"tp": 5, "fp": 1, "fn": 0, "tn": 2, "precision": pytest.approx(5 / 6, abs=1e-5), "recall": 1.0}
+
+
+def test_runtime_classifier_crops_frames_like_the_trainer(trained: tuple[Path, Path, dict]) -> None:
+    from robot.learn.folders import read_rgb
+    from robot.perception.classify import ObstacleClassifier
+
+    data, out, _ = trained
+    classifier = ObstacleClassifier(OnnxModel(out))
+    folder = next((data / "test").glob("*-s0"))
+    record = json.loads((folder / "index.jsonl").read_text().splitlines()[0])
+    rgb = read_rgb(folder / "rgb" / f"{record['frame']}.png")
+    frame = Frame(t=1.25, seq=3, bgr=np.ascontiguousarray(rgb[:, :, ::-1]), gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+    boxes = [o["bbox"] for o in record["objects"]]
+    results = classifier.classify(frame, boxes)
+    assert len(results) == len(boxes) and all(r.t == 1.25 for r in results)
+    expected = classifier.probabilities([crop_box(rgb, b, margin=0.15, size=32) for b in boxes])
+    for result, row in zip(results, expected, strict=True):
+        assert result.probabilities == pytest.approx(tuple(row), abs=1e-6)
+        assert result.label == CLASSES[int(np.argmax(row))] and result.is_obstacle == (result.label != BACKGROUND)
+    assert [r.label for r in results] == [o["class"] for o in record["objects"]]
+    assert classifier.classify(frame, []) == ()
+
+
+def test_crop_box_is_square_around_the_box_and_repeats_borders() -> None:
+    image = np.zeros((40, 60, 3), np.uint8)
+    image[10:20, 30:50] = 255  # a 20x10 box
+    crop = crop_box(image, (30, 10, 50, 20), margin=0.0, size=20)
+    # square of side 20 centred on the box: the box fills the middle 10 rows
+    assert crop.shape == (20, 20, 3)
+    assert crop[5:15].min() == 255 and crop[:4].max() == 0 and crop[16:].max() == 0
+    corner = np.zeros((30, 30, 3), np.uint8)
+    corner[:, :, 1] = 200
+    edge = crop_box(corner, (0, 0, 10, 10), margin=0.5, size=16)
+    assert edge[:, :, 1].min() == 200  # outside the image: the border pixels repeated
+    with pytest.raises(ValueError, match="empty box"):
+        crop_box(image, (5, 5, 5, 9), margin=0.1, size=32)
+
+
+def test_class_folders_of_crops(tmp_path: Path) -> None:
+    from robot.eval import classifier as classifier_eval
+    from robot.learn import classifier
+
+    rng = np.random.default_rng(0)
+    for name, colour in (("cup", (230, 30, 30)), ("shoe", (30, 30, 230))):
+        (tmp_path / "crops" / name).mkdir(parents=True)
+        for k in range(8):
+            h, w = (20 + k, 30)
+            image = np.clip(np.asarray(colour, np.float32) + rng.normal(0, 10, (h, w, 3)), 0, 255).astype(np.uint8)
+            cv2.imwrite(str(tmp_path / "crops" / name / f"{k}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "mine.onnx"
+    metrics = classifier.train(train_args("classifier", tmp_path / "crops", out, "--epochs", "2", "--holdout", "0.25"))
+    card = read_card(out)
+    assert card.classes == ("cup", "shoe") and card.dataset["crops"] == {"train": 12, "held-out": 4}
+    assert metrics["split"] == "held-out" and metrics["crops"] == 4 and "obstacle_vs_background" not in metrics
+    result = classifier_eval.evaluate(eval_args(tmp_path / "crops", out))
+    assert result["split"] == "held-out" and result["confusion"] == metrics["confusion"]
+
+
+def test_bad_settings_are_usage_errors(tmp_path: Path) -> None:
+    from robot.learn import classifier
+
+    data = write_fixture_dataset(tmp_path / "data", {"train": 4, "val": 2, "test": 2})
+    with pytest.raises(UsageError, match="--margin"):
+        classifier.train(train_args("classifier", data, tmp_path / "m.onnx", "--margin", "2"))
+    with pytest.raises(UsageError, match="gives no crops"):
+        classifier.train(train_args("classifier", data, tmp_path / "m.onnx", "--min-box", "100", "--background", "0"))
+    meta = json.loads((data / "dataset.json").read_text())
+    meta["obstacle_classes"] = ["box"]
+    (data / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(UsageError, match=r"class 'bin' is not one of \['box', 'background'\]"):
+        classifier.train(train_args("classifier", data, tmp_path / "m.onnx"))
+
+
+def test_crops_what_robot_dataset_writes(tmp_path: Path) -> None:
+    from robot.learn.classifier import rendered_crops
+    from robot.learn.folders import read_meta
+    from tests.dataset_fixture import write_tiny_dataset
+
+    data = write_tiny_dataset(tmp_path / "rendered", frames_per_world=3)
+    meta = read_meta(data)
+    classes = (*meta["obstacle_classes"], BACKGROUND)
+    crops = rendered_crops(data, "test", meta, classes, margin=0.15, min_box=8, min_pixels=60, min_visible=0.0,
+                           background=1, jitter=False, seed=0)  # fmt: skip
+    records = [json.loads(line) for f in (data / "test").glob("*/index.jsonl") for line in f.read_text().splitlines()]
+    usable = [o for r in records for o in r["objects"] if o["pixels"] >= 60 and min(o["bbox"][2] - o["bbox"][0], o["bbox"][3] - o["bbox"][1]) >= 8]
+    assert crops.images.shape[1:] == (32, 32, 3) and crops.images.dtype == np.uint8
+    assert int(np.sum(crops.labels != classes.index(BACKGROUND))) == len(usable)
+    assert 0 < int(np.sum(crops.labels == classes.index(BACKGROUND))) <= len(records)

@@ -1,0 +1,296 @@
+"""robot train place / robot eval place / the runtime place classifier, on tiny synthetic data.
+
+The fixture dataset (robot-dataset/1, written here) is easy on purpose: each room kind has its
+own wall colour, frames vary in light level and noise. The tests check the plumbing (export,
+parity, card, eval, class folders, the runtime wrapper) and that training learns something;
+not the accuracy targets, which are measured on rendered worlds (docs/models.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from robot.errors import UsageError
+from robot.inference import ModelError, OnnxModel, read_card
+from robot.state import Frame
+
+PLACES = ("corridor", "office")
+OBSTACLES = ("box", "bin")
+LABELS = {"background": 0, "floor": 1, "tape": 2, "wall": 3, "robot": 4, "box": 5, "bin": 6}
+WALL = {"corridor": (60, 90, 200), "office": (200, 120, 50)}
+SIZE = (80, 60)
+
+
+def write_fixture_dataset(root: Path, frames: dict[str, int] | None = None, seed: int = 0) -> Path:
+    """A robot-dataset/1 folder: walls coloured by room kind, a floor, red boxes and blue bins."""
+    frames = frames or {"train": 24, "val": 8, "test": 12}
+    rng = np.random.default_rng(seed)
+    worlds = {"train": ["w_a", "w_b"], "val": ["w_c"], "test": ["w_d"]}
+    index_texts = []
+    for split, count in frames.items():
+        for world in worlds[split]:
+            folder = root / split / f"{world}-s0"
+            (folder / "rgb").mkdir(parents=True)
+            (folder / "labels").mkdir()
+            lines = []
+            for k in range(count // len(worlds[split])):
+                place = PLACES[k % 2]
+                w, h = SIZE
+                labels = np.full((h, w), LABELS["wall"], np.uint8)
+                labels[h // 2 :] = LABELS["floor"]
+                rgb = np.zeros((h, w, 3), np.float32)
+                rgb[: h // 2] = WALL[place]
+                rgb[h // 2 :] = (120, 120, 120)
+                objects = []
+                for _ in range(int(rng.integers(1, 3))):
+                    cls = OBSTACLES[int(rng.integers(0, 2))]
+                    side = int(rng.integers(10, 20))
+                    x0, y0 = int(rng.integers(0, w - side)), int(rng.integers(h // 3, h - side))
+                    x1, y1 = x0 + side, y0 + side
+                    if cls == "box":
+                        rgb[y0:y1, x0:x1] = (220, 40, 40)
+                        labels[y0:y1, x0:x1] = LABELS["box"]
+                    else:
+                        mask = np.zeros((h, w), np.uint8)
+                        cv2.circle(mask, ((x0 + x1) // 2, (y0 + y1) // 2), side // 2, 1, -1)
+                        rgb[mask > 0] = (40, 60, 230)
+                        labels[mask > 0] = LABELS["bin"]
+                    objects.append({"class": cls, "bbox": [x0, y0, x1, y1], "contact_px": [(x0 + x1) / 2, y1],
+                                    "floor_m": [1.0, 0.0], "visible": 1.0})  # fmt: skip
+                level = float(rng.choice([0.5, 1.0, 1.5]))
+                image = np.clip(rgb * level + rng.normal(0, 8, rgb.shape), 0, 255).astype(np.uint8)
+                name = f"{k:06d}"
+                cv2.imwrite(str(folder / "rgb" / f"{name}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+                cv2.imwrite(str(folder / "labels" / f"{name}.png"), labels)
+                lines.append(json.dumps({
+                    "frame": name, "t": k / 10, "world": world, "room": f"{world}/{place}", "place": place,
+                    "pose": [0.0, 0.0, 0.0], "camera": {"height_m": 0.12, "pitch_deg": 20.0},
+                    "lighting": {"level": level}, "augment": {}, "objects": objects,
+                }))  # fmt: skip
+            text = "\n".join(lines) + "\n"
+            (folder / "index.jsonl").write_text(text)
+            index_texts.append(text)
+    meta = {
+        "format": "robot-dataset/1",
+        "camera": {"width": SIZE[0], "height": SIZE[1]},
+        "labels": LABELS,
+        "obstacle_classes": list(OBSTACLES),
+        "places": list(PLACES),
+        "splits": worlds,
+        "generator": {"fixture": True},
+        "hash": str(abs(hash("".join(index_texts)))),
+    }
+    (root / "dataset.json").write_text(json.dumps(meta))
+    return root
+
+
+def write_class_folders(root: Path, per_class: int = 10, seed: int = 1) -> Path:
+    """One folder per class of JPEGs: bluish and orange pictures of two sizes."""
+    rng = np.random.default_rng(seed)
+    for place in PLACES:
+        (root / place).mkdir(parents=True)
+        for k in range(per_class):
+            h, w = (64, 64) if k % 2 else (48, 80)
+            image = np.clip(np.asarray(WALL[place], np.float32) * rng.uniform(0.6, 1.4) + rng.normal(0, 10, (h, w, 3)), 0, 255)
+            cv2.imwrite(str(root / place / f"{k:03d}.jpg"), cv2.cvtColor(image.astype(np.uint8), cv2.COLOR_RGB2BGR))
+    (root / "notes.txt").write_text("not an image: ignored\n")
+    return root
+
+
+def train_args(model: str, data: Path, out: Path, *extra: str) -> argparse.Namespace:
+    """The arguments `robot train MODEL` would pass."""
+    import importlib
+
+    from robot.commands import train as train_cmd
+
+    parser = argparse.ArgumentParser()
+    train_cmd._common(parser, model)
+    importlib.import_module(f"robot.learn.{model}").add_arguments(parser)
+    args = parser.parse_args(["--data", str(data), "--out", str(out), "--threads", "1", *extra])
+    args.model = model
+    return args
+
+
+def eval_args(data: Path | None, model: Path) -> argparse.Namespace:
+    return argparse.Namespace(data=data, model=model, json=True)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    from robot.learn import place
+
+    root = tmp_path_factory.mktemp("place")
+    data = write_fixture_dataset(root / "data")
+    out = root / "place.onnx"
+    metrics = place.train(train_args("place", data, out, "--epochs", "6", "--batch-size", "8"))
+    return data, out, metrics
+
+
+def test_training_writes_a_checked_model_and_its_card(trained: tuple[Path, Path, dict]) -> None:
+    data, out, metrics = trained
+    card = read_card(out)
+    assert card.task == "place" and card.classes == PLACES
+    assert card.inputs[0].shape == ("batch", 3, 24, 32) and card.outputs[0].shape == ("batch", 2)
+    assert card.preprocess["size"] == [32, 24] and card.preprocess["channels"] == "rgb"
+    assert card.training["onnx_parity_max_abs"] <= 1e-4
+    assert card.training["optimizer"] == "Adam" and card.training["lr"] == 5e-4
+    assert card.dataset["layout"] == "robot-dataset/1" and card.dataset["frames"] == {"train": 24, "val": 8, "test": 12}
+    assert card.latency_ms["threads_1"]["median"] > 0 and card.latency_ms["pi4_factor"] == 10.0
+    assert card.parameters > 1_000_000
+    assert card.metrics == metrics and metrics["split"] == "test" and metrics["frames"] == 12
+    history = card.training["history"]
+    assert history[-1]["loss"] < history[0]["loss"]
+    # easy data: far above chance (0.5) on the held-out world
+    assert metrics["accuracy"] >= 0.9
+    assert set(metrics["per_class"]) == set(PLACES)
+    assert set(metrics["per_lighting"]) <= {"dim", "nominal", "bright"}
+    assert sum(r["frames"] for r in metrics["per_lighting"].values()) == 12
+
+
+def test_eval_reproduces_the_cards_test_figures(trained: tuple[Path, Path, dict]) -> None:
+    from robot.eval import place
+
+    data, out, metrics = trained
+    result = place.evaluate(eval_args(data, out))
+    assert result["split"] == "test"
+    for key in ("accuracy", "per_class", "per_lighting", "confusion", "frames"):
+        assert result[key] == metrics[key]
+    matrix = np.asarray(result["confusion"]["rows_true_cols_predicted"])
+    assert matrix.sum() == 12 and np.trace(matrix) / 12 == pytest.approx(result["accuracy"])
+    text = place.format_result(result)
+    assert "corridor" in text and "accuracy" in text and "lighting" in text
+    json.dumps(result)
+
+
+def test_eval_without_data_uses_the_cards_dataset(trained: tuple[Path, Path, dict]) -> None:
+    from robot.eval import place
+
+    data, out, metrics = trained
+    assert place.evaluate(eval_args(None, out))["accuracy"] == metrics["accuracy"]
+
+
+def test_runtime_classifier_runs_frames_in_bgr_like_the_trainer(trained: tuple[Path, Path, dict]) -> None:
+    from robot.learn.folders import read_rgb
+    from robot.perception.place import PlaceClassifier
+
+    data, out, _ = trained
+    classifier = PlaceClassifier(OnnxModel(out))
+    rgb = read_rgb(next((data / "test").glob("*/rgb/*.png")))
+    frame = Frame(t=3.5, seq=7, bgr=np.ascontiguousarray(rgb[:, :, ::-1]), gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+    estimate = classifier.classify(frame)
+    expected = classifier.probabilities([rgb])[0]
+    assert estimate.t == 3.5 and estimate.place == PLACES[int(np.argmax(expected))]
+    assert estimate.probabilities == pytest.approx(tuple(expected), abs=1e-6)
+    assert sum(estimate.probabilities) == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(AttributeError):
+        estimate.place = "office"  # type: ignore[misc]
+
+
+def test_a_model_of_another_task_is_refused(trained: tuple[Path, Path, dict], tmp_path: Path) -> None:
+    from robot.perception.place import PlaceClassifier
+
+    _, out, _ = trained
+    copy = tmp_path / "other.onnx"
+    copy.write_bytes(out.read_bytes())
+    card = json.loads(out.with_suffix(".json").read_text())
+    card["task"] = "segment"
+    copy.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ModelError, match="not a place model"):
+        PlaceClassifier(OnnxModel(copy))
+
+
+def test_class_folders_train_on_part_and_eval_scores_the_held_out_part(tmp_path: Path) -> None:
+    from robot.eval import place as place_eval
+    from robot.learn import place
+
+    data = write_class_folders(tmp_path / "rooms")
+    out = tmp_path / "real" / "place.onnx"
+    metrics = place.train(train_args("place", data, out, "--epochs", "2", "--holdout", "0.2", "--size", "32x32"))
+    card = read_card(out)
+    assert card.dataset["layout"] == "class-folders" and card.dataset["images"] == {"corridor": 10, "office": 10}
+    assert card.dataset["frames"] == {"train": 16, "held-out": 4}
+    assert card.inputs[0].shape == ("batch", 3, 32, 32)
+    assert metrics["split"] == "held-out" and metrics["frames"] == 4
+    result = place_eval.evaluate(eval_args(data, out))
+    assert result["split"] == "held-out" and result["accuracy"] == metrics["accuracy"]
+    # another folder of the same classes: every image is scored
+    other = write_class_folders(tmp_path / "more", per_class=3, seed=5)
+    every = place_eval.evaluate(eval_args(other, out))
+    assert every["split"] == "all" and every["frames"] == 6
+
+
+def test_stratified_split_is_seeded_disjoint_and_per_class() -> None:
+    from robot.learn.folders import stratified_split
+
+    labels = np.repeat([0, 1, 2], [10, 5, 1])
+    kept, held = stratified_split(labels, 0.2, seed=3)
+    assert set(kept).isdisjoint(held) and len(kept) + len(held) == 16
+    assert [int(np.sum(labels[held] == c)) for c in (0, 1, 2)] == [2, 1, 0]
+    again = stratified_split(labels, 0.2, seed=3)
+    assert np.array_equal(again[1], held)
+    assert not np.array_equal(stratified_split(labels, 0.2, seed=4)[1], held)
+    with pytest.raises(UsageError, match="--holdout"):
+        stratified_split(labels, 1.0, seed=0)
+
+
+def test_bad_data_folders_are_usage_errors(tmp_path: Path) -> None:
+    from robot.learn.place import load_place_data
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UsageError, match="one folder per class"):
+        load_place_data(tmp_path / "empty", (32, 24), holdout=0.2, seed=0)
+    data = write_fixture_dataset(tmp_path / "data", {"train": 4, "val": 2, "test": 2})
+    meta = json.loads((data / "dataset.json").read_text())
+    meta["places"] = ["corridor", "kitchen"]
+    (data / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(UsageError, match=r"place 'office' is not one of \['corridor', 'kitchen'\]"):
+        load_place_data(data, (32, 24), holdout=0.2, seed=0)
+    meta["format"] = "something/2"
+    (data / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(UsageError, match="dataset.json: `format` must be 'robot-dataset/1'"):
+        load_place_data(data, (32, 24), holdout=0.2, seed=0)
+
+
+def test_size_flag_is_checked() -> None:
+    from robot.learn.place import _size
+
+    assert _size("64x48") == (64, 48)
+    for bad in ("64", "8x8", "axb"):
+        with pytest.raises(argparse.ArgumentTypeError, match="--size"):
+            _size(bad)
+
+
+def test_reads_what_robot_dataset_writes(tmp_path: Path) -> None:
+    from robot.learn.place import load_place_data
+    from tests.dataset_fixture import write_tiny_dataset
+
+    data = write_tiny_dataset(tmp_path / "rendered", frames_per_world=3)
+    loaded = load_place_data(data, (32, 24), holdout=0.2, seed=0)
+    meta = json.loads((data / "dataset.json").read_text())
+    assert loaded.classes == tuple(meta["places"]) and loaded.report == "test"
+    assert {k: len(v) for k, v in loaded.splits.items()} == {"train": 3, "val": 3, "test": 3}
+    assert loaded.splits["test"].images.shape == (3, 24, 32, 3)
+    assert all(b in {"dim", "nominal", "bright"} for b in loaded.splits["test"].lighting)
+    assert loaded.dataset["hash"] == meta["hash"]
+
+
+def test_per_image_normalisation_removes_the_light_level() -> None:
+    from robot.perception.place import place_input
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(20, 120, (48, 64, 3)).astype(np.uint8)
+    brighter = (image.astype(np.float32) * 2).astype(np.uint8)
+    pre = {"size": [32, 24], "scale": 1 / 255, "mean": [0, 0, 0], "std": [1, 1, 1], "normalise": "image"}
+    x = place_input(image, pre)
+    assert x.shape == (1, 3, 24, 32)
+    assert np.allclose(x.mean(axis=(2, 3)), 0, atol=1e-4) and np.allclose(x.std(axis=(2, 3)), 1, atol=1e-4)
+    assert np.allclose(place_input(brighter, pre), x, atol=0.05)  # up to the uint8 rounding of the resize
+    plain = place_input(image, {**pre, "normalise": "dataset", "mean": [0.5] * 3, "std": [0.25] * 3})
+    shrunk = cv2.resize(image, (32, 24), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)[None].astype(np.float32)
+    assert np.allclose(plain, (shrunk / 255 - 0.5) / 0.25, atol=1e-5)
