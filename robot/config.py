@@ -234,7 +234,7 @@ class ModelsConfig:
     #: intra-op threads of each onnxruntime session (the compute pool runs sessions side by side)
     threads: int = field(default=1, metadata=_num(1, 4))
     #: which follower finds the path: the U-Net (`segment`) or the colour threshold (`colour`)
-    path_follower: str = field(default="colour", metadata=_choice("segment", "colour"))
+    path_follower: str = field(default="segment", metadata=_choice("segment", "colour"))
 
 
 @dataclass(frozen=True)

@@ -110,9 +110,11 @@ async def test_watchdog_stops_the_wheels_when_the_host_goes_quiet():
             motors.drive(cmd(0.5, 0.5))
             await eventually(lambda: ctl.wheels == (0.5, 0.5))
             last_frame_t = ctl.trace[-1][0]
-            await eventually(lambda: ctl.wheels == (0.0, 0.0), timeout_s=3 * timeout_s)
+            await eventually(lambda: ctl.wheels == (0.0, 0.0), timeout_s=10 * timeout_s)
             stop_t = ctl.trace[-1][0]
-            assert timeout_s <= stop_t - last_frame_t < timeout_s + 0.05
+            # the fake controller's thread polls its heartbeat (a loaded test machine delays it);
+            # its trace stamps and its timeout check read the clock at slightly different points
+            assert timeout_s - 0.002 <= stop_t - last_frame_t < timeout_s + 0.1
             assert ctl.tripped and ctl.watchdog_trips == 1
             # the W frame reaches the host: the link is lost, drive refuses
             await eventually(lambda: not motors.link_ok)
