@@ -131,8 +131,9 @@ def check_watchdog(cfg: Config, watchdog_s: float = SERVICE_WATCHDOG_S) -> Row:
 
 
 def model_paths(cfg: Config) -> list[Path]:
-    """Every ONNX file the config names: each string value ending in ``.onnx``, a relative one
-    taken from the ``models`` package folder."""
+    """Every ONNX file the config names: each string value ending in ``.onnx`` (a relative one
+    taken from the ``models`` package folder), and the models the firmware loads by name (the
+    U-Net when ``[models] path_follower = "segment"``)."""
     import models
 
     base = Path(models.__file__).resolve().parent
@@ -144,6 +145,11 @@ def model_paths(cfg: Config) -> list[Path]:
             if isinstance(value, str) and value.lower().endswith(".onnx"):
                 path = Path(value)
                 found.append(path if path.is_absolute() else base / path)
+    # the models the firmware loads by name ([models] dir, docs/models.md)
+    from robot.inference import model_path
+
+    if cfg.models.path_follower == "segment":
+        found.append(model_path(cfg, "segment"))
     return found
 
 

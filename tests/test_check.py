@@ -90,7 +90,7 @@ def test_sim_config_passes_every_row(sim_config: Path, capsys: pytest.CaptureFix
     assert rows["camera"].detail == "fake selected (drivers.camera = 'sim')"
     assert "no GPIO in use" in rows["gpio"].detail
     assert rows["uart"].status == check.SKIP
-    assert rows["models"].detail == "no models configured"
+    assert rows["models"].detail == "1 loaded with the shapes their cards declare: segment.onnx"
     assert all(row.status in (check.OK, check.SKIP) for row in rows.values())
     for name in check.ROWS:  # every row is printed
         assert f"  {name} " in out
@@ -371,8 +371,13 @@ def test_broken_model_file_fails(tmp_path: Path) -> None:
     assert row.status == check.FAIL and "onnxruntime cannot load it" in row.detail
 
 
-def test_config_without_onnx_files_lists_no_models() -> None:
-    assert check.model_paths(load_config(None)) == []
+def test_the_firmware_s_models_are_checked_and_the_colour_follower_needs_none() -> None:
+    from robot.inference import MODELS_DIR
+
+    assert check.model_paths(load_config(None)) == [MODELS_DIR / "segment.onnx"]
+    assert check.model_paths(load_config(None, overrides={"models.path_follower": "colour"})) == []
+    row = check.check_models(check.model_paths(load_config(None)))
+    assert row == check.Row("models", check.OK, "1 loaded with the shapes their cards declare: segment.onnx")
 
 
 # -- the table ----------------------------------------------------------------------------------
