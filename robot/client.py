@@ -241,30 +241,27 @@ async def drive(
     return exit_status(interrupted)
 
 
-async def stop(cfg: Config, *, socket_path: str | Path | None = None, stream: TextIO = sys.stderr) -> int:
-    """``robot drive --stop``: end whatever session the service runs."""
+async def _ask(cfg: Config, socket_path: str | Path | None, request: dict[str, Any]) -> dict[str, Any]:
+    """One request to the running service and its reply; a usage error if none listens."""
     path = socket_path or cfg.service.socket_path
     opened = await _open(path)
     if opened is None:
         raise UsageError(f"no service is listening on {path}")
     connection = Connection(*opened)
     try:
-        reply = await connection.request({"op": "stop"})
+        return await connection.request(request)
     finally:
         connection.close()
+
+
+async def stop(cfg: Config, *, socket_path: str | Path | None = None, stream: TextIO = sys.stderr) -> int:
+    """``robot drive --stop``: end whatever session the service runs."""
+    reply = await _ask(cfg, socket_path, {"op": "stop"})
     stream.write(f"stopped: {reply.get('stopped')}\n" if reply.get("stopped") else "nothing was running\n")
     return 0
 
 
 async def status(cfg: Config, *, socket_path: str | Path | None = None, as_json: bool = False) -> int:
-    path = socket_path or cfg.service.socket_path
-    opened = await _open(path)
-    if opened is None:
-        raise UsageError(f"no service is listening on {path}")
-    connection = Connection(*opened)
-    try:
-        reply = await connection.request({"op": "status"})
-    finally:
-        connection.close()
+    reply = await _ask(cfg, socket_path, {"op": "status"})
     print(json.dumps(reply["status"], indent=2) if as_json else format_status_line(reply["status"], width=400))
     return 0

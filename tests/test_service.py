@@ -185,6 +185,32 @@ def test_a_watchdog_rate_too_slow_for_systemd_is_refused_before_touching_hardwar
     assert not (tmp_path / "hardware.lock").exists()
 
 
+class NotifyListener:
+    """systemd's side of sd_notify: every datagram on ``path`` with the time it arrived."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.received: list[tuple[float, bytes]] = []
+        self._server = _bind_notify_socket(path)
+        self._server.settimeout(0.05)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._listen, daemon=True)
+        self._thread.start()
+
+    def _listen(self) -> None:
+        while not self._stop.is_set():
+            try:
+                message = self._server.recv(4096)
+            except TimeoutError:
+                continue
+            self.received.append((time.monotonic(), message))  # stamped on arrival
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._server.close()
+
+
 # -- the service in a thread of this process --------------------------------------------------
 
 
@@ -469,23 +495,9 @@ def test_teleop_under_an_obstacle_stop_allows_backing_away_only(tmp_path: Path) 
 
 
 def test_watchdog_pings_come_from_the_loop_and_stop_when_it_freezes(tmp_path: Path) -> None:
-    notify_path = str(tmp_path / "notify.sock")
-    server = _bind_notify_socket(notify_path)
-    server.settimeout(0.05)
     cfg = service_config(tmp_path)
-    received: list[tuple[float, bytes]] = []
-    stop = threading.Event()
-
-    def listen() -> None:
-        while not stop.is_set():
-            try:
-                message = server.recv(4096)
-            except TimeoutError:
-                continue
-            received.append((time.monotonic(), message))
-
-    listener = threading.Thread(target=listen, daemon=True)
-    listener.start()
+    listener = NotifyListener(str(tmp_path / "notify.sock"))
+    notify_path, received = listener.path, listener.received
     old = os.environ.get("NOTIFY_SOCKET")
     os.environ["NOTIFY_SOCKET"] = notify_path
     try:
@@ -504,9 +516,7 @@ def test_watchdog_pings_come_from_the_loop_and_stop_when_it_freezes(tmp_path: Pa
             os.environ.pop("NOTIFY_SOCKET", None)
         else:
             os.environ["NOTIFY_SOCKET"] = old
-        stop.set()
-        listener.join()
-        server.close()
+        listener.close()
     kinds = [m.split(b"\n")[0] for _, m in received]
     assert kinds[0] == b"STATUS=warming the Numba kernels" and b"READY=1" in kinds
     pings = [t for t, m in received if m == b"WATCHDOG=1"]
@@ -545,22 +555,8 @@ def test_robot_run_under_a_notify_socket_ready_watchdog_freeze_and_sigterm(tmp_p
     from robot.recording import Recording
 
     config = write_config(tmp_path)
-    notify_path = str(tmp_path / "notify.sock")
-    server = _bind_notify_socket(notify_path)
-    server.settimeout(0.05)
-    received: list[tuple[float, bytes]] = []
-    stop = threading.Event()
-
-    def listen() -> None:
-        while not stop.is_set():
-            try:
-                message = server.recv(4096)
-            except TimeoutError:
-                continue
-            received.append((time.monotonic(), message))
-
-    listener = threading.Thread(target=listen, daemon=True)
-    listener.start()
+    listener = NotifyListener(str(tmp_path / "notify.sock"))
+    notify_path, received = listener.path, listener.received
     proc = _robot(
         "run", "--config", str(config), "--no-plots",
         env={"NOTIFY_SOCKET": notify_path, "WATCHDOG_USEC": "2000000"},
@@ -589,9 +585,7 @@ def test_robot_run_under_a_notify_socket_ready_watchdog_freeze_and_sigterm(tmp_p
     finally:
         if proc.poll() is None:
             proc.kill()
-        stop.set()
-        listener.join()
-        server.close()
+        listener.close()
     assert proc.returncode == 128 + signal.SIGTERM, stderr.decode()[-2000:]
     ready_at = next(t for t, m in received if m.startswith(b"READY=1"))
     pings = [t for t, m in received if m == b"WATCHDOG=1"]
