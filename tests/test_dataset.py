@@ -245,6 +245,22 @@ def test_splits_never_share_worlds(tiny: Path) -> None:
     assert kinds["train"] == kinds["test"] == set(ROOM_KINDS)
 
 
+def test_val_seeds_hold_out_randomisations_of_the_training_worlds(tmp_path: Path) -> None:
+    from robot.learn.dataset import write_dataset
+
+    plan = make_plan(["office", "corridor", "clutter"], [0, 1], 4, ["clutter"], [], 0.0, val_seeds=[1])
+    assert plan.split_of("office", 0) == "train" and plan.split_of("office", 1) == "val"
+    assert plan.split_of("corridor", 1) == "val" and plan.split_of("clutter", 1) == "test"
+    write_dataset(tmp_path / "d", plan)
+    ds = open_dataset(tmp_path / "d")
+    assert [p.name for p in ds.episodes("train")] == ["corridor-s0", "office-s0"]
+    assert [p.name for p in ds.episodes("val")] == ["corridor-s1", "office-s1"]
+    assert [p.name for p in ds.episodes("test")] == ["clutter-s0", "clutter-s1"]
+    assert ds.meta["generator"]["val_seeds"] == [1]
+    # the test world stays out of training and validation whatever the seed
+    assert {f.world for f in ds.frames("train")} | {f.world for f in ds.frames("val")} == {"office", "corridor"}
+
+
 def test_same_seed_same_frames_other_seed_other_frames() -> None:
     spec = load_world("corridor")
 
@@ -299,6 +315,9 @@ def _main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
         (["--worlds", "office", "--split-test", "office"], "leave no world to train on"),
         (["--augment", "1.5"], "`--augment` must be a fraction in [0, 1]; got 1.5"),
         (["--worlds", "office,,corridor"], "without empty entries"),
+        (["--seeds", "0,1", "--val-seeds", "2"], "`--val-seeds`: 2 is not one of the --seeds (0,1)"),
+        (["--seeds", "0,1", "--val-seeds", "0-1"], "`--val-seeds` takes every seed"),
+        (["--val-seeds", "x"], "`--val-seeds` must be"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(argv: list[str], needle: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,

@@ -18,10 +18,10 @@ def _names(flag: str, text: str) -> list[str]:
     return items
 
 
-def _seeds(text: str) -> list[int]:
+def _seeds(text: str, flag: str = "--seeds") -> list[int]:
     """``0,1,2`` or a range ``0-9``."""
     seeds: list[int] = []
-    for part in _names("--seeds", text):
+    for part in _names(flag, text):
         lo, sep, hi = part.partition("-")
         try:
             if sep:
@@ -32,9 +32,9 @@ def _seeds(text: str) -> list[int]:
             else:
                 seeds.append(int(part))
         except ValueError:
-            raise UsageError(f"`--seeds` must be non-negative integers or ranges like 0-9, comma-separated; got {text!r}") from None
+            raise UsageError(f"`{flag}` must be non-negative integers or ranges like 0-9, comma-separated; got {text!r}") from None
     if any(s < 0 for s in seeds):
-        raise UsageError(f"`--seeds` must be non-negative; got {text!r}")
+        raise UsageError(f"`{flag}` must be non-negative; got {text!r}")
     return seeds
 
 
@@ -49,6 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--split-test", default=None,
                    help="comma-separated worlds held out for testing (default: office_c,atrium); never trained on")
     p.add_argument("--split-val", default=None, help="comma-separated worlds for validation (default: lab_b)")
+    p.add_argument("--val-seeds", default="",
+                   help="seeds whose episodes of the training worlds go to val (held-out randomisations; default none)")
     p.add_argument("--augment", type=float, default=0.4,
                    help="fraction of frames given paper 000's augmentations (default 0.4)")
     p.add_argument("--height-jitter-m", type=float, default=0.01,
@@ -70,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     plan = make_plan(
         worlds, _seeds(args.seeds), args.frames_per_world, test, val, args.augment,
         height_jitter_m=args.height_jitter_m, pitch_jitter_deg=args.pitch_jitter_deg,
+        val_seeds=_seeds(args.val_seeds, "--val-seeds") if args.val_seeds else (),
     )
     prepare_out(args.out, args.overwrite)
     tty = sys.stderr.isatty()

@@ -210,6 +210,16 @@ class Plan:
     #: the camera's random height and pitch offsets per frame, at most (uniform)
     height_jitter_m: float = 0.01
     pitch_jitter_deg: float = 2.0
+    #: seeds whose episodes of the training worlds go to ``val`` instead (held-out
+    #: randomisations of the trained layouts, beside or instead of validation worlds)
+    val_seeds: tuple[int, ...] = ()
+
+    def split_of(self, world: str, seed: int) -> str:
+        """The split the episode of ``world`` with ``seed`` belongs to."""
+        for split, worlds in self.splits.items():
+            if world in worlds:
+                return "val" if split == "train" and seed in self.val_seeds else split
+        raise KeyError(world)
 
     def frames_per_episode(self) -> int:
         return max(1, math.ceil(self.frames_per_world / len(self.seeds)))
@@ -217,7 +227,8 @@ class Plan:
 
 def make_plan(worlds: Sequence[str], seeds: Sequence[int], frames_per_world: int,
               test: Sequence[str] | None, val: Sequence[str] | None, augment: float = 0.4,
-              *, height_jitter_m: float = 0.01, pitch_jitter_deg: float = 2.0) -> Plan:
+              *, height_jitter_m: float = 0.01, pitch_jitter_deg: float = 2.0,
+              val_seeds: Sequence[int] = ()) -> Plan:
     """Check the arguments, load the worlds (each room needs a ``kind``) and split them by
     name; :class:`UsageError` names the flag or world file at fault."""
     from drivers.sim.world import WorldError, load_world
@@ -262,9 +273,14 @@ def make_plan(worlds: Sequence[str], seeds: Sequence[int], frames_per_world: int
     train = [w for w in names if w not in test and w not in val]
     if not train:
         raise UsageError("`--split-test`/`--split-val` leave no world to train on; keep at least one world out of them")
+    for s in val_seeds:
+        if s not in seeds:
+            raise UsageError(f"`--val-seeds`: {s} is not one of the --seeds ({','.join(map(str, seeds))})")
+    if val_seeds and set(seeds) <= set(val_seeds):
+        raise UsageError("`--val-seeds` takes every seed; keep at least one seed of the training worlds for training")
     return Plan(
         sources, tuple(seeds), frames_per_world, {"train": train, "val": list(val), "test": list(test)}, augment,
-        height_jitter_m, pitch_jitter_deg,
+        height_jitter_m, pitch_jitter_deg, tuple(sorted(set(val_seeds))),
     )
 
 
@@ -292,7 +308,6 @@ def write_dataset(out: Path, plan: Plan, *, generator: dict[str, Any] | None = N
     cfg = Config()
     body = body_from_config(cfg)
     specs = {name: load_world(source) for name, source in plan.worlds.items()}
-    split_of = {w: s for s, ws in plan.splits.items() for w in ws}
     out.mkdir(parents=True, exist_ok=True)
     per_episode = plan.frames_per_episode()
     total = per_episode * len(plan.seeds) * len(specs)
@@ -302,8 +317,8 @@ def write_dataset(out: Path, plan: Plan, *, generator: dict[str, Any] | None = N
     t0 = time.perf_counter()
     render_s = 0.0
     for name, spec in specs.items():
-        split = split_of[name]
         for seed in plan.seeds:
+            split = plan.split_of(name, seed)
             episode = out / split / f"{name}-s{seed}"
             (episode / "rgb").mkdir(parents=True, exist_ok=True)
             (episode / "labels").mkdir(parents=True, exist_ok=True)
@@ -337,7 +352,7 @@ def write_dataset(out: Path, plan: Plan, *, generator: dict[str, Any] | None = N
         "places": list(ROOM_KINDS),
         "splits": plan.splits,
         "generator": {"command": "robot dataset", "worlds": list(plan.worlds.values()), "seeds": list(plan.seeds),
-                      "frames_per_world": plan.frames_per_world, "frames_per_episode": per_episode,
+                      "val_seeds": list(plan.val_seeds), "frames_per_world": plan.frames_per_world, "frames_per_episode": per_episode,
                       "augment": plan.augment, "height_jitter_m": plan.height_jitter_m,
                       "pitch_jitter_deg": plan.pitch_jitter_deg, **(generator or {})},
         "counts": counts,
