@@ -27,7 +27,6 @@ Data (``--data``):
 from __future__ import annotations
 
 import argparse
-import sys
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -267,6 +266,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         count_parameters,
         export_onnx,
         finish_card,
+        fit_image_classifier,
         onnx_specs,
         require_torch,
         seed_everything,
@@ -294,48 +294,16 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "margin": args.margin,
         "crop": "square on the box centre, side = longer box side * (1 + 2 margin), border replicated",
     }
-    labels = torch.from_numpy(train_part.labels)
-    counts = torch.bincount(labels, minlength=len(data.classes)).float()
-    weights = torch.where(counts > 0, counts.sum() / (len(data.classes) * counts.clamp_min(1)), torch.zeros_like(counts))
-    model = build_model(len(data.classes))
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
-    # the learning rate decays from --lr to 0 over the epochs (cosine), one step per epoch
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs)
-    loss_fn = torch.nn.CrossEntropyLoss(weight=weights)
-    generator = torch.Generator().manual_seed(args.seed)
     val = data.splits.get("val")
-    val_x = torch.from_numpy(classifier_input(list(val.images), preprocess)) if val is not None else None
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
-    history: list[dict[str, float]] = []
-    best: tuple[float, int, dict[str, Any]] | None = None
-    for epoch in range(1, args.epochs + 1):
-        model.train()
-        order = torch.randperm(len(labels), generator=generator)
-        total, seen = 0.0, 0
-        for start in range(0, len(order), args.batch_size):
-            batch = order[start : start + args.batch_size]
-            x = (_augment(torch, raw[batch], generator) - m) / s
-            loss = loss_fn(model(x), labels[batch])
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            total += loss.item() * len(batch)
-            seen += len(batch)
-        schedule.step()
-        row = {"epoch": epoch, "loss": round(total / seen, 5)}
-        if val_x is not None:
-            model.eval()
-            with torch.no_grad():
-                predicted = torch.cat([model(val_x[i : i + 1024]).argmax(1) for i in range(0, len(val_x), 1024)]).numpy()
-            present = np.unique(val.labels)
-            row["val_balanced_accuracy"] = round(float(np.mean([np.mean(predicted[val.labels == c] == c) for c in present])), 5)
-            if best is None or row["val_balanced_accuracy"] > best[0]:
-                best = (row["val_balanced_accuracy"], epoch, {k: v.clone() for k, v in model.state_dict().items()})
-        history.append(row)
-        print(f"classifier epoch {epoch}/{args.epochs}: "
-              + ", ".join(f"{k} {v}" for k, v in row.items() if k != "epoch"), file=sys.stderr, flush=True)
-    if best is not None:
-        model.load_state_dict(best[2])
+    model = build_model(len(data.classes))
+    fitted = fit_image_classifier(
+        torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=args.epochs,
+        batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+        prepare=lambda x, generator: (_augment(torch, x, generator) - m) / s,
+        val_x=torch.from_numpy(classifier_input(list(val.images), preprocess)) if val is not None else None,
+        val_labels=val.labels if val is not None else None, tag="classifier",
+    )
     exported = torch.nn.Sequential(model, torch.nn.Softmax(dim=1)).eval()
     report = data.splits[data.report]
     example = torch.from_numpy(classifier_input(list(report.images[:8]), preprocess))
@@ -351,19 +319,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         **score_crops(OnnxModel(args.out, threads=args.threads, card=provisional), report, data.classes),
     }
     training = {
-        "optimizer": "Adam",
-        "lr": args.lr,
-        "lr_schedule": "cosine decay to 0 over the epochs",
-        "loss": "class-weighted cross-entropy",
-        "class_weights": [round(float(w), 4) for w in weights],
-        "epochs": args.epochs,
-        "batch_size": args.batch_size,
-        "selected_epoch": best[1] if best is not None else args.epochs,
-        "selection": "best val balanced accuracy" if best is not None else "last epoch",
+        **{k: v for k, v in fitted.items() if k != "history"},
         "augment": "horizontal flip p=0.5, light gain U(0.75, 1.25); train boxes also jittered by up to 10 %",
         "seed": args.seed,
         "threads": args.threads,
-        "history": history,
+        "history": fitted["history"],
     }
     finish_card(
         args.out,

@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import random
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,86 @@ def seed_everything(seed: int, threads: int | None = None) -> None:
 
 def count_parameters(model: Any) -> int:
     return int(sum(p.numel() for p in model.parameters()))
+
+
+def fit_image_classifier(
+    torch: Any,
+    model: Any,
+    images: Any,
+    labels: Any,
+    *,
+    classes: list[str],
+    epochs: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+    prepare: Any,
+    val_x: Any | None,
+    val_labels: np.ndarray | None,
+    tag: str,
+) -> dict[str, Any]:
+    """The training loop the image classifiers share (``place``, ``classifier``).
+
+    ``images`` (N, 3, H, W) float in [0, 1] and ``labels`` (N,) int64; ``prepare(x, generator)``
+    turns a batch into the network's input (augmentation, then normalisation). Adam at ``lr``
+    decayed to 0 over the epochs (cosine, one step per epoch), cross-entropy weighted by class
+    ``n / (classes x n_class)`` (the classes are unbalanced and the targets are per class), and
+    the epoch with the best ``val`` balanced accuracy (the mean of the per-class recalls over the
+    classes present) is loaded back into ``model``. Returns what the card's ``training`` records.
+    """
+    counts = torch.bincount(labels, minlength=len(classes)).float()
+    weights = torch.where(counts > 0, counts.sum() / (len(classes) * counts.clamp_min(1)), torch.zeros_like(counts))
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs)
+    loss_fn = torch.nn.CrossEntropyLoss(weight=weights)
+    generator = torch.Generator().manual_seed(seed)
+    history: list[dict[str, float]] = []
+    best: tuple[float, int, dict[str, Any]] | None = None
+    for epoch in range(1, epochs + 1):
+        model.train()
+        order = torch.randperm(len(labels), generator=generator)
+        total, seen = 0.0, 0
+        for start in range(0, len(order), batch_size):
+            batch = order[start : start + batch_size]
+            loss = loss_fn(model(prepare(images[batch], generator)), labels[batch])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * len(batch)
+            seen += len(batch)
+        schedule.step()
+        row: dict[str, float] = {"epoch": epoch, "loss": round(total / seen, 5)}
+        if val_x is not None and val_labels is not None and len(val_labels):
+            model.eval()
+            with torch.no_grad():
+                predicted = torch.cat([model(val_x[i : i + 256]).argmax(1) for i in range(0, len(val_x), 256)]).numpy()
+            row["val_accuracy"] = round(float(np.mean(predicted == val_labels)), 5)
+            row["val_balanced_accuracy"] = round(balanced_accuracy(predicted, val_labels), 5)
+            if best is None or row["val_balanced_accuracy"] > best[0]:
+                best = (row["val_balanced_accuracy"], epoch, {k: v.clone() for k, v in model.state_dict().items()})
+        history.append(row)
+        print(f"{tag} epoch {epoch}/{epochs}: " + ", ".join(f"{k} {v}" for k, v in row.items() if k != "epoch"),
+              file=sys.stderr, flush=True)
+    if best is not None:
+        model.load_state_dict(best[2])
+    return {
+        "optimizer": "Adam",
+        "lr": lr,
+        "lr_schedule": "cosine decay to 0 over the epochs",
+        "loss": "class-weighted cross-entropy",
+        "class_weights": [round(float(w), 4) for w in weights],
+        "epochs": epochs,
+        "batch_size": batch_size,
+        "selected_epoch": best[1] if best is not None else epochs,
+        "selection": "best val balanced accuracy" if best is not None else "last epoch",
+        "history": history,
+    }
+
+
+def balanced_accuracy(predicted: np.ndarray, true: np.ndarray) -> float:
+    """The mean over the classes present in ``true`` of the fraction of them predicted right."""
+    present = np.unique(true)
+    return float(np.mean([np.mean(predicted[true == c] == c) for c in present])) if len(present) else 0.0
 
 
 def files_hash(paths: list[Path]) -> str:

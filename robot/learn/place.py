@@ -21,7 +21,6 @@ The module imports no PyTorch at import time (``robot eval place`` uses its load
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -213,6 +212,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         count_parameters,
         export_onnx,
         finish_card,
+        fit_image_classifier,
         require_torch,
         seed_everything,
     )
@@ -243,48 +243,22 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "layout": "NCHW",
         "resize": "cv2.INTER_AREA, whole frame",
     }
-    labels = torch.from_numpy(train_part.labels)
-    model = build_model(len(data.classes))
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
-    # the learning rate decays from --lr to 0 over the epochs (cosine), one step per epoch
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=args.epochs)
-    loss_fn = torch.nn.CrossEntropyLoss()
-    generator = torch.Generator().manual_seed(args.seed)
     val = data.splits.get("val")
-    val_x = torch.from_numpy(place_input(list(val.images), preprocess)) if val is not None else None
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
-    history: list[dict[str, float]] = []
-    best: tuple[float, int, dict[str, Any]] | None = None
-    for epoch in range(1, args.epochs + 1):
-        model.train()
-        order = torch.randperm(len(labels), generator=generator)
-        total, seen = 0.0, 0
-        for start in range(0, len(order), args.batch_size):
-            batch = order[start : start + args.batch_size]
-            x = _augment(torch, raw[batch], generator)
-            if args.normalise == "image":
-                x = (x - x.mean(dim=(2, 3), keepdim=True)) / x.std(dim=(2, 3), keepdim=True, correction=0).clamp_min(1e-3)
-            x = (x - m) / s
-            loss = loss_fn(model(x), labels[batch])
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            total += loss.item() * len(batch)
-            seen += len(batch)
-        schedule.step()
-        row = {"epoch": epoch, "loss": round(total / seen, 5)}
-        if val_x is not None:
-            model.eval()
-            with torch.no_grad():
-                predicted = torch.cat([model(val_x[i : i + 256]).argmax(1) for i in range(0, len(val_x), 256)])
-            row["val_accuracy"] = round(float((predicted.numpy() == val.labels).mean()), 5)
-            if best is None or row["val_accuracy"] > best[0]:
-                best = (row["val_accuracy"], epoch, {k: v.clone() for k, v in model.state_dict().items()})
-        history.append(row)
-        print(f"place epoch {epoch}/{args.epochs}: "
-              + ", ".join(f"{k} {v}" for k, v in row.items() if k != "epoch"), file=sys.stderr, flush=True)
-    if best is not None:
-        model.load_state_dict(best[2])
+
+    def prepare(x: Any, generator: Any) -> Any:
+        x = _augment(torch, x, generator)
+        if args.normalise == "image":
+            x = (x - x.mean(dim=(2, 3), keepdim=True)) / x.std(dim=(2, 3), keepdim=True, correction=0).clamp_min(1e-3)
+        return (x - m) / s
+
+    model = build_model(len(data.classes))
+    fitted = fit_image_classifier(
+        torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=args.epochs,
+        batch_size=args.batch_size, lr=args.lr, seed=args.seed, prepare=prepare,
+        val_x=torch.from_numpy(place_input(list(val.images), preprocess)) if val is not None else None,
+        val_labels=val.labels if val is not None else None, tag="place",
+    )
     exported = torch.nn.Sequential(model, torch.nn.Softmax(dim=1)).eval()
     report = data.splits[data.report]
     example = torch.from_numpy(place_input(list(report.images[:4]), preprocess))
@@ -301,18 +275,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         **score_images(OnnxModel(args.out, threads=args.threads, card=provisional), report, data.classes),
     }
     training = {
-        "optimizer": "Adam",
-        "lr": args.lr,
-        "lr_schedule": "cosine decay to 0 over the epochs",
-        "loss": "cross-entropy",
-        "epochs": args.epochs,
-        "batch_size": args.batch_size,
-        "selected_epoch": best[1] if best is not None else args.epochs,
-        "selection": "best val accuracy" if best is not None else "last epoch",
+        **{k: v for k, v in fitted.items() if k != "history"},
         "augment": "horizontal flip p=0.5, light gain U(0.75, 1.25)",
         "seed": args.seed,
         "threads": args.threads,
-        "history": history,
+        "history": fitted["history"],
     }
     finish_card(
         args.out,
