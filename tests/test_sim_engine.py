@@ -246,6 +246,32 @@ def test_camera_labels_obstacles_by_class(make_world: Any) -> None:
     assert not (world.render_labels() == LABELS["box"]).any()
 
 
+CHAIR = {"name": "chair", "class": "chair", "shape": "box", "size_m": [0.45, 0.45, 0.85], "at": [2.0, 1.5],
+         "yaw_deg": 180.0}
+PERSON = {"name": "walker", "class": "person", "shape": "cylinder", "radius_m": 0.2, "height_m": 1.7, "at": [2.0, 1.5]}
+
+
+@pytest.mark.parametrize("obstacle", [CHAIR, PERSON], ids=["chair", "person"])
+def test_chairs_and_people_are_drawn_as_parts_inside_their_collision_shape(make_world: Any, obstacle: dict[str, Any]) -> None:
+    hull_only = make_world(room([obstacle | {"class": "box"}]))
+    parts = make_world(room([obstacle]))
+    label = LABELS[obstacle["class"]]
+    # the camera sees the parts: fewer pixels than the hull, with a gap between the legs
+    hull_px = int((hull_only.render_labels() == LABELS["box"]).sum())
+    labels = parts.render_labels()
+    part_px = int((labels == label).sum())
+    assert 0.15 * hull_px < part_px < 0.8 * hull_px
+    rows = np.flatnonzero((labels == label).any(axis=1))
+    low = labels[rows.max() - 3]  # just above the feet: leg, floor or wall, leg
+    cols = np.flatnonzero(low == label)
+    assert (low[cols.min() : cols.max()] != label).sum() >= 3
+    # the robot still collides with the whole shape: the clearance is the hull's
+    assert parts.clearance_m() == pytest.approx(hull_only.clearance_m(), abs=1e-6)
+    # every part carries the obstacle's name for the segmentation's instances
+    names = [n for n, obj in parts.mjcf.geom_objects.items() if obj == obstacle["name"]]
+    assert len(names) >= 5 and all(parts.mjcf.geom_labels[n] == label for n in names)
+
+
 def test_lighting_changes_with_time(make_world: Any) -> None:
     world = make_world(room(lighting=[{"at_s": 0.1, "level": 0.4, "ramp_s": 0.1}]))
     bright = world.render_rgb().mean()

@@ -12,6 +12,9 @@ What the model holds (element reference: https://mujoco.readthedocs.io/en/stable
 - the tape as thin flat boxes along the polyline, visual only (contype = conaffinity = 0,
   group 2);
 - static obstacles as world geoms, moving ones as mocap bodies the engine moves by time;
+  boxes and bins are drawn as their collision shape, chairs and people as parts inside it
+  (:data:`CLASS_PARTS`: seat, legs and backrest; legs, body, arms and head), with the
+  collision shape itself hidden (group 4) so the camera and the sonar see the parts;
 - the robot: a free-joint chassis box, two wheels on hinge joints driven by velocity
   servos behind a first-order filter (``dyntype="filterexact"``: the motor lag), a
   frictionless caster sphere (``condim=1``), the camera and the sonar site.
@@ -51,6 +54,7 @@ GROUP_ROBOT = 1
 GROUP_TAPE = 2
 GROUP_FLOOR = 3  # visual floor per room
 GROUP_CONTACT_FLOOR = 4  # the hidden collision plane
+GROUP_CONTACT_HULL = 4  # hidden collision shapes of obstacles drawn as parts
 
 ROBOT_BODY = "robot"
 CAMERA = "robot_camera"
@@ -196,14 +200,67 @@ def _add_obstacle_materials(asset: ET.Element, spec: WorldSpec) -> None:
         _sub(asset, "material", name=name, texture=name, specular="0.05")
 
 
-def _obstacle_geom(parent: ET.Element, obstacle: Obstacle, local: bool) -> str:
+#: the obstacle classes drawn as parts inside their collision shape (see :func:`_parts`)
+CLASS_PARTS: tuple[str, ...] = ("chair", "person")
+
+
+def _chair_parts(sx: float, sy: float, sz: float) -> list[dict[str, str]]:
+    """A chair inside its ``sx`` x ``sy`` x ``sz`` box, backrest on the -x side: four legs,
+    a seat at about 0.45 m (scaled down for low boxes) and a backrest up to the full height."""
+    seat_z = min(0.46, 0.55 * sz)
+    seat_t, leg, back_t = 0.04, 0.018, 0.035
+    parts = [{"type": "box", "pos": _f(0, 0, seat_z - seat_t / 2), "size": _f(sx / 2, sy / 2, seat_t / 2)}]
+    for ix in (-1, 1):
+        for iy in (-1, 1):
+            parts.append({"type": "box", "pos": _f(ix * (sx / 2 - leg), iy * (sy / 2 - leg), (seat_z - seat_t) / 2),
+                          "size": _f(leg, leg, (seat_z - seat_t) / 2)})
+    back_h = sz - seat_z
+    parts.append({"type": "box", "pos": _f(-sx / 2 + back_t / 2, 0, seat_z + back_h / 2),
+                  "size": _f(back_t / 2, sy / 2, back_h / 2)})
+    return parts
+
+
+def _person_parts(r: float, h: float) -> list[dict[str, str]]:
+    """A standing person inside a cylinder of radius ``r`` and height ``h``, facing +x: two
+    legs, a body, two arms hanging beside it and a head."""
+    hip, shoulder = 0.47 * h, 0.80 * h
+    head_r = min(0.11, 0.065 * h)
+    leg_r, arm_r = 0.33 * r, 0.16 * r
+    parts = [{"type": "cylinder", "pos": _f(0, side * 0.42 * r, hip / 2), "size": _f(leg_r, hip / 2)}
+             for side in (-1, 1)]
+    parts.append({"type": "box", "pos": _f(0, 0, (hip + shoulder) / 2),
+                  "size": _f(0.45 * r, 0.66 * r, (shoulder - hip) / 2)})
+    parts += [{"type": "cylinder", "pos": _f(0, side * (0.66 * r + arm_r), (0.52 * h + shoulder) / 2),
+               "size": _f(arm_r, (shoulder - 0.52 * h) / 2)} for side in (-1, 1)]
+    parts.append({"type": "sphere", "pos": _f(0, 0, min(h - head_r, shoulder + 0.035 * h + head_r)), "size": _f(head_r)})
+    return parts
+
+
+def _parts(obstacle: Obstacle) -> list[dict[str, str]]:
+    """The visual parts of an obstacle of a :data:`CLASS_PARTS` class, in its local frame
+    (origin at its centre on the floor), or ``[]`` when it is drawn as its collision shape
+    (other classes, or a chair that is not a box or a person that is not a cylinder)."""
+    height = obstacle.height_m
+    assert height is not None
+    if obstacle.cls == "chair" and obstacle.shape == "box" and obstacle.size_m is not None:
+        sx, sy, _ = obstacle.size_m
+        return _chair_parts(sx, sy, height)
+    if obstacle.cls == "person" and obstacle.shape == "cylinder" and obstacle.radius_m is not None:
+        return _person_parts(obstacle.radius_m, height)
+    return []
+
+
+def _obstacle_geom(parent: ET.Element, obstacle: Obstacle, local: bool) -> list[str]:
+    """Add an obstacle's geoms under ``parent`` (the world, or its mocap body when ``local``)
+    and return their names: the collision shape ``obstacle/NAME`` first, then its parts."""
     name = f"obstacle/{obstacle.name}"
     height = obstacle.height_m
     assert height is not None
     x, y = (0.0, 0.0) if local else obstacle.at
+    parts = _parts(obstacle)
     attrs = {
         "name": name, "pos": _f(x, y, height / 2), "material": _obstacle_material(obstacle),
-        "group": str(GROUP_WORLD), **_WORLD_CONTACT,
+        "group": str(GROUP_CONTACT_HULL if parts else GROUP_WORLD), **_WORLD_CONTACT,
     }
     if obstacle.shape == "box":
         assert obstacle.size_m is not None
@@ -215,7 +272,14 @@ def _obstacle_geom(parent: ET.Element, obstacle: Obstacle, local: bool) -> str:
     if not local:
         attrs["euler"] = _f(0, 0, obstacle.yaw_deg)
     _sub(parent, "geom", **attrs)
-    return name
+    names = [name]
+    if parts:
+        holder = parent if local else _sub(parent, "body", name=name, pos=_f(x, y, 0), euler=_f(0, 0, obstacle.yaw_deg))
+        for k, part in enumerate(parts):
+            names.append(f"{name}/part{k}")
+            _sub(holder, "geom", name=names[-1], material=_obstacle_material(obstacle), group=str(GROUP_WORLD),
+                 **_NO_CONTACT, **part)
+    return names
 
 
 def _robot(worldbody: ET.Element, spec: WorldSpec, body: RobotBody) -> tuple[str, ...]:
@@ -333,12 +397,13 @@ def build_mjcf(spec: WorldSpec, body: RobotBody) -> MjcfWorld:
             body_name = f"mover/{obstacle.name}"
             mover = _sub(world, "body", name=body_name, mocap="true", pos=_f(*obstacle.at, 0),
                          euler=_f(0, 0, obstacle.yaw_deg))
-            name = _obstacle_geom(mover, obstacle, local=True)
+            names = _obstacle_geom(mover, obstacle, local=True)
             movers.append(body_name)
         else:
-            name = _obstacle_geom(world, obstacle, local=False)
-        labels[name] = label_for_class(obstacle.cls)
-        objects[name] = obstacle.name
+            names = _obstacle_geom(world, obstacle, local=False)
+        for name in names:
+            labels[name] = label_for_class(obstacle.cls)
+            objects[name] = obstacle.name
 
     robot_geoms = _robot(world, spec, body)
     for name in robot_geoms:
