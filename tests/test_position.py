@@ -145,8 +145,12 @@ def test_mlp_trains_exports_and_beats_the_mean_on_an_easy_set(tmp_path: Path) ->
     result = evaluate(args)
     assert result["mlp"] == metrics["mlp"] and result["geometric"] == metrics["geometric"]
     assert set(result["jitter"]) >= {"pitch_dev_deg", "small_pitch_dev", "large_pitch_dev"}
+    # the distance bands partition the scored boxes; the geometry's error grows with the range
+    bands = result["per_band"]
+    assert set(bands) <= {"0-1m", "1-2m", "2-3m", "3-6m"} and "0-1m" in bands
+    assert sum(b["mlp"]["scored"] for b in bands.values()) == result["mlp"]["scored"]
     text = format_result(result)
-    assert "MLP" in text and "mathematical solution" in text
+    assert "MLP" in text and "mathematical solution" in text and "x 0-1m" in text
 
     runtime = PositionModel.load(out)
     found, valid = runtime(np.array([synthetic_box(1.0, 0.1, 0.2, 0.12, 20.0), [0, 10, 20, 50]]), W, H)

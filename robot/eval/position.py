@@ -8,7 +8,9 @@ Beside Table 3 it reports how the camera's height and pitch jitter (the dataset'
 camera against the nominal one) affect each: the errors on the frames with the smallest and the
 largest pitch deviation (halves split at the median), and the mathematical solution given the
 true per-frame camera (``geometric_true_camera``), which separates what the jitter costs from
-what the box-bottom-is-the-contact assumption costs.
+what the box-bottom-is-the-contact assumption costs. ``per_band`` gives both errors per band
+of true forward distance (:data:`DISTANCE_BANDS_M`): one image row covers about d^2 / (h f) of
+floor, so the error grows with the square of the range.
 """
 
 from __future__ import annotations
@@ -57,6 +59,10 @@ def _errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     }
 
 
+#: forward-distance bands (m) of ``per_band``: how the errors grow with the range
+DISTANCE_BANDS_M: tuple[tuple[float, float], ...] = ((0.0, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 6.0))
+
+
 def score(samples: Any, mlp: Any, ground: GroundPlane) -> dict[str, Any]:
     """Table 3 on ``samples`` (:class:`robot.learn.position.Samples`) for the onnxruntime MLP
     ``mlp`` (:class:`robot.inference.OnnxModel`) and the mathematical solution on ``ground``."""
@@ -69,6 +75,11 @@ def score(samples: Any, mlp: Any, ground: GroundPlane) -> dict[str, Any]:
         "samples": len(samples),
         "mlp": _errors(pred_mlp, samples.floor),
         "geometric": _errors(pred_geo, samples.floor),
+        "per_band": {
+            f"{lo:g}-{hi:g}m": {"mlp": _errors(pred_mlp[m], samples.floor[m]), "geometric": _errors(pred_geo[m], samples.floor[m])}
+            for lo, hi in DISTANCE_BANDS_M
+            for m in [(samples.floor[:, 0] >= lo) & (samples.floor[:, 0] < hi)] if m.any()
+        },
     }
     known = np.isfinite(samples.cam_height_m) & np.isfinite(samples.cam_pitch_deg)
     if known.any():
@@ -119,6 +130,10 @@ def format_result(result: dict[str, Any]) -> str:
     for label, key in names:
         if key in result:
             rows.append(f"  {label:<24} {result[key]['mean_err_x_cm']:>9.2f} {result[key]['mean_err_y_cm']:>9.2f}")
+    for band, figures in result.get("per_band", {}).items():
+        mlp, geo = figures["mlp"], figures["geometric"]
+        rows.append(f"  x {band:<8} ({mlp['scored']:>5} boxes)  MLP {mlp['mean_err_x_cm']:.2f}/{mlp['mean_err_y_cm']:.2f}"
+                    f"  mathematical {geo['mean_err_x_cm']:.2f}/{geo['mean_err_y_cm']:.2f} cm")
     jitter = result.get("jitter")
     if jitter:
         rows.append(f"  camera jitter: pitch {jitter['pitch_dev_deg']['mean']:.2f} deg mean, height "
