@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from drivers.base import Camera, Motors, RangeSensor
 from drivers.errors import MotorLinkLost
@@ -32,6 +33,9 @@ from robot.perception.ranging import fuse_range
 from robot.record import NullRecorder, Recorder
 from robot.safety import Safety, TaskHealth
 from robot.state import Board, Command, SafetyVerdict
+
+if TYPE_CHECKING:
+    from robot.perception.place import PlaceClassifier
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +73,17 @@ def path_follower(cfg: Config, ground: GroundPlane) -> ColourPathFollower:
     return ColourPathFollower(cfg.path, ground, **kwargs)
 
 
+def place_classifier(cfg: Config) -> PlaceClassifier | None:
+    """The room classifier when ``[models] place = "on"`` (a missing or mis-shaped model stops
+    start-up naming the file), else ``None``."""
+    if cfg.models.place != "on":
+        return None
+    from robot.inference import OnnxModel, model_path
+    from robot.perception.place import PlaceClassifier
+
+    return PlaceClassifier(OnnxModel(model_path(cfg, "place"), threads=cfg.models.threads))
+
+
 class Firmware:
     def __init__(
         self,
@@ -94,6 +109,7 @@ class Firmware:
         self.arbiter = Arbiter(cfg.control)
         ground = ground_plane(cfg)
         self.follower = path_follower(cfg, ground)
+        self.place = place_classifier(cfg)
         self.detector = ObstacleDetector(
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
         )
@@ -112,6 +128,7 @@ class Firmware:
         self._stopped_reason: str | None = None
         self._last_frame_seq = -1
         self._last_path_seq = -1
+        self._last_place_seq = -1
         self._last_control_t: float | None = None
         lp = cfg.loop
         sonar_period = max(1.0 / lp.sonar_hz, sonar.min_period_s)
@@ -125,6 +142,8 @@ class Firmware:
             PeriodicTask("control", 1.0 / lp.control_hz, self._control_step, phase_s=0.008, critical=True),
             PeriodicTask("watchdog", 1.0 / lp.watchdog_hz, self._watchdog_step, phase_s=0.011, critical=True),
         ]
+        if self.place is not None:
+            self.tasks.append(PeriodicTask("place", 1.0 / lp.place_hz, self._place_step, phase_s=0.013))
         self.loop = ControlLoop(runtime, self.tasks, on_start=[self.camera.start], on_exit=[self.stop_motors])
 
     # -- tasks --------------------------------------------------------------------------------
@@ -172,6 +191,16 @@ class Firmware:
         self.board.path = estimate
         tick.input_age("frame", now - frame.t)
         self.recorder.write("path", estimate.t, estimate)
+
+    async def _place_step(self, tick: Tick) -> None:
+        frame = self.board.frame
+        if self.place is None or frame is None or frame.seq == self._last_place_seq:
+            return
+        self._last_place_seq = frame.seq
+        estimate = await self.runtime.compute("place", self.place.classify, frame)
+        self.board.place = estimate
+        tick.input_age("frame", self.runtime.now() - frame.t)
+        self.recorder.write("place", estimate.t, estimate)
 
     async def _detect_step(self, tick: Tick) -> None:
         frame = self.board.frame

@@ -133,7 +133,8 @@ def check_watchdog(cfg: Config, watchdog_s: float = SERVICE_WATCHDOG_S) -> Row:
 def model_paths(cfg: Config) -> list[Path]:
     """Every ONNX file the config names: each string value ending in ``.onnx`` (a relative one
     taken from the ``models`` package folder), and the models the firmware loads by name (the
-    U-Net when ``[models] path_follower = "segment"``)."""
+    U-Net when ``[models] path_follower = "segment"``, the room classifier when ``[models] place =
+    "on"``)."""
     import models
 
     base = Path(models.__file__).resolve().parent
@@ -150,6 +151,8 @@ def model_paths(cfg: Config) -> list[Path]:
 
     if cfg.models.path_follower == "segment":
         found.append(model_path(cfg, "segment"))
+    if cfg.models.place == "on":
+        found.append(model_path(cfg, "place"))
     return found
 
 

@@ -40,6 +40,8 @@ class LoopConfig:
     detect_hz: float = field(default=30.0, metadata=_num(1, 120, unit="Hz"))
     control_hz: float = field(default=20.0, metadata=_num(5, 100, unit="Hz"))
     watchdog_hz: float = field(default=2.0, metadata=_num(0.5, 20, unit="Hz"))
+    #: the room classifier's rate when ``[models] place = "on"`` (the room changes in seconds)
+    place_hz: float = field(default=2.0, metadata=_num(0.1, 30, unit="Hz"))
     workers: int = field(default=2, metadata=_num(1, 8))
 
 
@@ -235,6 +237,8 @@ class ModelsConfig:
     threads: int = field(default=1, metadata=_num(1, 4))
     #: which follower finds the path: the U-Net (`segment`) or the colour threshold (`colour`)
     path_follower: str = field(default="segment", metadata=_choice("segment", "colour"))
+    #: run the room classifier (`place`) on the newest frame at `[loop] place_hz`; the status's `room`
+    place: str = field(default="off", metadata=_choice("on", "off"))
 
 
 @dataclass(frozen=True)

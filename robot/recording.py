@@ -73,6 +73,7 @@ TOPICS: dict[str, str] = {
     "log": "/log",
     "status": "/status",
     "pose": "/pose",
+    "place": "/place",
 }
 #: the topic the obstacle mask goes to (written with ``obstacles``)
 MASK_TOPIC = "/detections/mask"

@@ -275,7 +275,7 @@ class Service:
             "speed_m_s": round(command.linear_m_s, 3) if command is not None else 0.0,
             "range_m": range_m,
             "range_state": reading.state.value if reading is not None else None,
-            "room": None,
+            "room": board.place.place if board.place is not None else None,
             "safety": list(board.verdict.reasons) if board.verdict is not None else [],
             "tasks": tasks,
             "overruns": sum(t.stats.overruns for t in fw.loop.tasks.values()),

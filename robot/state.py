@@ -94,6 +94,8 @@ class Board:
     obstacles: Any = None
     #: the sonar reading fused with the camera's nearest obstacle ahead (eq 14)
     fused: Any = None
+    #: the room classifier's latest estimate (robot.perception.place.PlaceEstimate)
+    place: Any = None
     #: distance travelled (integrated commanded speed) since the start
     odometry_m: float = 0.0
     #: ``odometry_m`` when ``last_valid_range`` arrived

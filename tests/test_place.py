@@ -294,3 +294,31 @@ def test_per_image_normalisation_removes_the_light_level() -> None:
     plain = place_input(image, {**pre, "normalise": "dataset", "mean": [0.5] * 3, "std": [0.25] * 3})
     shrunk = cv2.resize(image, (32, 24), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)[None].astype(np.float32)
     assert np.allclose(plain, (shrunk / 255 - 0.5) / 0.25, atol=1e-5)
+
+
+def test_the_firmware_runs_the_room_classifier_at_its_rate_and_reports_the_room(
+    trained: tuple[Path, Path, dict], tmp_path: Path
+) -> None:
+    """``[models] place = "on"``: a place task on the newest frame at ``[loop] place_hz``, its
+    estimates recorded on the ``place`` channel; a missing model stops start-up naming it."""
+    import io
+
+    from robot.sim import SimOptions, run_sim
+
+    _, model, _ = trained
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(f'[models]\ndir = "{model.parent}"\nplace = "on"\npath_follower = "colour"\n[loop]\nplace_hz = 4.0\n')
+    run = run_sim(SimOptions(world="office", duration_s=3.0, seed=1, progress=False, plots=False, config=[cfg]),
+                  stream=io.StringIO())
+    estimates = run.recorder.get("place")
+    assert 10 <= len(estimates) <= 13  # 4 Hz over 3 s
+    classes = json.loads(model.with_suffix(".json").read_text())["classes"]
+    assert all(e.place in classes and abs(sum(e.probabilities) - 1) < 1e-4 for _, e in estimates)
+    assert run.firmware.board.place is estimates[-1][1]
+    assert run.firmware.loop.tasks["place"].stats.overruns == 0
+
+    missing = tmp_path / "missing.toml"
+    missing.write_text(f'[models]\ndir = "{tmp_path / "nowhere"}"\nplace = "on"\npath_follower = "colour"\n')
+    with pytest.raises((ModelError, UsageError), match="nowhere/place.onnx"):
+        run_sim(SimOptions(world="office", duration_s=1.0, seed=1, progress=False, plots=False, config=[missing]),
+                stream=io.StringIO())
