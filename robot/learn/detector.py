@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -319,6 +320,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             schedule.step()
             total += loss.item() * len(idx)
         history.append(round(total / len(order), 4))
+        print(f"detector epoch {_epoch + 1}/{args.epochs}: loss {history[-1]}", file=sys.stderr, flush=True)
     model.eval()
     example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), INPUT_SIZE).repeat(2, axis=0))
     worst = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["boxes", "scores"])
