@@ -322,3 +322,18 @@ def test_the_firmware_runs_the_room_classifier_at_its_rate_and_reports_the_room(
     with pytest.raises((ModelError, UsageError), match="nowhere/place.onnx"):
         run_sim(SimOptions(world="office", duration_s=1.0, seed=1, progress=False, plots=False, config=[missing]),
                 stream=io.StringIO())
+
+
+def test_the_service_status_reports_the_room_the_classifier_sees(trained: tuple[Path, Path, dict], tmp_path: Path) -> None:
+    import time
+
+    from tests.test_service import ThreadService, request, service_config
+
+    _, model, _ = trained
+    cfg = service_config(tmp_path).replace("models", dir=str(model.parent), place="on", path_follower="colour")
+    classes = json.loads(model.with_suffix(".json").read_text())["classes"]
+    with ThreadService(cfg):
+        time.sleep(1.5)
+        status = request(cfg.service.socket_path, {"op": "status"})[0]["status"]
+        assert status["room"] in classes
+        assert status["tasks"]["place"]["hz"] == pytest.approx(cfg.loop.place_hz, abs=1.0)
