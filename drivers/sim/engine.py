@@ -50,7 +50,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LABELS", "Collision", "ObstacleState", "RenderError", "SimWorld", "Truth",
-    "choose_gl_backend", "sonar_ray_directions", "wheel_target_speed_m_s",
+    "Offscreen", "choose_gl_backend", "open_offscreen", "sonar_ray_directions", "wheel_target_speed_m_s",
 ]
 
 #: a sonar return counts only if the angle between the ray and the surface normal is below
@@ -190,7 +190,7 @@ def _gl_context_class(backend: str) -> Any:
     return GLContext
 
 
-class _Offscreen:
+class Offscreen:
     """A small offscreen renderer on MuJoCo's low-level API (``mjr_render``, ``mjr_readPixels``).
 
     It owns its GL context, made from the backend chosen here rather than the one
@@ -344,6 +344,22 @@ class Truth:
 # the world
 
 
+
+def open_offscreen(mj: Any, model: Any, width: int, height: int) -> Offscreen:
+    """An :class:`Offscreen` renderer for ``model`` on the backend of this process (``MUJOCO_GL``
+    if set, else the one probed once per process: probing EGL again would terminate the display
+    ``mujoco.egl`` holds); :class:`RenderError` says what to install when it cannot be made."""
+    backend = os.environ.get("MUJOCO_GL", "").strip().lower() or _backend_for_this_process()
+    try:
+        return Offscreen(mj, model, width, height, backend)
+    except (ImportError, RuntimeError, OSError, AttributeError, mj.FatalError) as exc:
+        packages = _GL_PACKAGES.get(backend, f"{_GL_PACKAGES['egl']} (EGL) or {_GL_PACKAGES['osmesa']} (osmesa)")
+        raise RenderError(
+            f"MuJoCo cannot render offscreen with MUJOCO_GL={backend!r} ({type(exc).__name__}: {exc}); "
+            f"install `apt install {packages}`, or set MUJOCO_GL to 'egl' or 'osmesa', "
+            "or build the world with render=False"
+        ) from exc
+
 class SimWorld:
     """A MuJoCo world with the robot in it. Not thread-safe: use it from the loop's thread.
 
@@ -478,17 +494,7 @@ class SimWorld:
 
     def _open_renderer(self) -> None:
         mj = self._mj
-        m = self._model
-        backend = os.environ.get("MUJOCO_GL", "").strip().lower() or _backend_for_this_process()
-        try:
-            self._renderer = _Offscreen(mj, m, self.body.camera_width_px, self.body.camera_height_px, backend)
-        except (ImportError, RuntimeError, OSError, AttributeError, mj.FatalError) as exc:
-            packages = _GL_PACKAGES.get(backend, f"{_GL_PACKAGES['egl']} (EGL) or {_GL_PACKAGES['osmesa']} (osmesa)")
-            raise RenderError(
-                f"MuJoCo cannot render offscreen with MUJOCO_GL={backend!r} ({type(exc).__name__}: {exc}); "
-                f"install `apt install {packages}`, or set MUJOCO_GL to 'egl' or 'osmesa', "
-                "or build the world with render=False"
-            ) from exc
+        self._renderer = open_offscreen(mj, self._model, self.body.camera_width_px, self.body.camera_height_px)
         self._scene_option = mj.MjvOption()
         self._scene_option.geomgroup[:] = 0
         self._scene_option.geomgroup[[GROUP_WORLD, GROUP_ROBOT, GROUP_TAPE, GROUP_FLOOR]] = 1

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -564,11 +563,9 @@ def _camera_quat(mj: Any, pitch_deg: float) -> np.ndarray:
 def _offscreen(mj: Any, model: Any, width: int, height: int) -> Any:
     """The engine's offscreen renderer on its own GL context, from the backend SimWorld uses
     (``MUJOCO_GL`` if set, else the probed one), whoever imported mujoco first."""
-    from drivers.sim.engine import _backend_for_this_process, _Offscreen
+    from drivers.sim.engine import open_offscreen
 
-    # probed once per process: probing EGL again would terminate the display mujoco.egl holds
-    backend = os.environ.get("MUJOCO_GL", "").strip().lower() or _backend_for_this_process()
-    return _Offscreen(mj, model, width, height, backend)
+    return open_offscreen(mj, model, width, height)
 
 
 @dataclass
