@@ -243,6 +243,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     _configure_logging(debug)
     try:
         args = build_parser().parse_args(argv)
+        #: the command line as given (``robot train`` records it in the model card)
+        args.argv = argv
         if args.command == "sim":
             return _cmd_sim(args)
         if args.command == "bench":

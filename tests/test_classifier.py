@@ -171,3 +171,40 @@ def test_crops_what_robot_dataset_writes(tmp_path: Path) -> None:
     assert crops.images.shape[1:] == (32, 32, 3) and crops.images.dtype == np.uint8
     assert int(np.sum(crops.labels != classes.index(BACKGROUND))) == len(usable)
     assert 0 < int(np.sum(crops.labels == classes.index(BACKGROUND))) <= len(records)
+
+
+def test_train_all_reruns_the_command_each_card_records(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``robot train MODEL`` records its arguments in the card; ``robot train all`` runs them
+    again into another folder and gets the same model (seeded, deterministic)."""
+    import json
+
+    from robot.cli import main
+
+    data = write_fixture_dataset(tmp_path / "data", {"train": 12, "val": 4, "test": 6}, seed=3)
+    committed = tmp_path / "models"
+    committed.mkdir()
+    argv = ["train", "classifier", "--data", str(data), "--epochs", "3", "--threads", "1",
+            "--out", str(committed / "classifier.onnx"), "--json"]
+    assert main(argv) == 0
+    card = json.loads((committed / "classifier.json").read_text())
+    assert card["training"]["command"] == ["train", "classifier", "--data", str(data), "--epochs", "3", "--threads", "1"]
+    capsys.readouterr()
+
+    again = tmp_path / "again"
+    assert main(["train", "all", "--cards", str(committed), "--models-dir", str(again), "--dry-run"]) == 0
+    assert capsys.readouterr().out.strip() == (
+        f"robot train classifier --data {data} --epochs 3 --threads 1 --out {again / 'classifier.onnx'}")
+    assert not again.exists()
+    assert main(["train", "all", "--cards", str(committed), "--models-dir", str(again), "--json"]) == 0
+    regenerated = json.loads((again / "classifier.json").read_text())
+    assert regenerated["metrics"] == card["metrics"]
+    assert regenerated["training"]["history"] == card["training"]["history"]
+    assert regenerated["training"]["command"] == card["training"]["command"]
+
+    # a card without its command cannot be regenerated: one line naming it
+    del card["training"]["command"]
+    (committed / "classifier.json").write_text(json.dumps(card))
+    capsys.readouterr()
+    assert main(["train", "all", "--cards", str(committed), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{committed / 'classifier.json'}: `training.command` must be" in err

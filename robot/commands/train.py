@@ -1,8 +1,12 @@
 """``robot train MODEL --data DIR --out FILE``: train one of the five models, export it to ONNX
-with its card; ``robot train all --data DIR`` regenerates every committed model.
+with its card; ``robot train all`` regenerates every committed model.
 
 Each model lives in ``robot.learn.<MODEL>`` with ``add_arguments(parser)`` (its own flags) and
 ``train(args) -> dict`` (writes ``args.out`` and its card, returns the card's metrics).
+
+The card records the command that trained the model (``training.command``: the ``robot train``
+arguments without ``--out`` and ``--json``), so ``robot train all`` can run each committed
+model's own command again, with its own dataset and flags, into ``--models-dir``.
 """
 
 from __future__ import annotations
@@ -10,6 +14,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import shlex
+from dataclasses import replace
 from pathlib import Path
 
 #: the models, in the order ``robot train all`` trains them
@@ -32,34 +38,89 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         _common(mp, model)
         importlib.import_module(f"robot.learn.{model}").add_arguments(mp)
         mp.set_defaults(func=run)
-    every = models.add_parser("all", help="regenerate every committed model from one rendered dataset")
-    every.add_argument("--data", type=Path, required=True, help="a dataset written by robot dataset")
-    every.add_argument("--models-dir", type=Path, default=Path("models"), help="where to write them (default models/)")
-    every.add_argument("--seed", type=int, default=0)
-    every.add_argument("--threads", type=int, default=2)
-    every.add_argument("--json", action="store_true")
+    every = models.add_parser(
+        "all", help="regenerate every committed model: run the training command each model card records")
+    every.add_argument("--cards", type=Path, default=None,
+                       help="the folder of the committed models and their cards (default: the shipped models/)")
+    every.add_argument("--models-dir", type=Path, default=None,
+                       help="where to write the regenerated models (default: over the committed ones)")
+    every.add_argument("--dry-run", action="store_true", help="print the commands, train nothing")
+    every.add_argument("--json", action="store_true", help="print every model's metrics as JSON")
     every.set_defaults(func=run_all)
 
 
-def run(args: argparse.Namespace) -> int:
+def recorded_command(argv: list[str]) -> list[str]:
+    """``argv`` (``train MODEL ...``) without ``--out`` and ``--json``: what a card records."""
+    kept: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--out":
+            skip = True
+        elif not arg.startswith("--out=") and arg != "--json":
+            kept.append(arg)
+    return kept
+
+
+def _train(args: argparse.Namespace) -> dict:  # type: ignore[type-arg]
+    """Train ``args.model`` and record its command line (``args.argv``) in the card."""
     metrics = importlib.import_module(f"robot.learn.{args.model}").train(args)
+    argv = getattr(args, "argv", None)
+    if argv:
+        from robot.inference import read_card, write_card
+
+        card = read_card(args.out)
+        write_card(args.out, replace(card, training={**card.training, "command": recorded_command(argv)}))
+    return metrics
+
+
+def run(args: argparse.Namespace) -> int:
+    metrics = _train(args)
     print(json.dumps(metrics, indent=2) if args.json else f"{args.model}: wrote {args.out} ({_brief(metrics)})")
     return 0
 
 
-def run_all(args: argparse.Namespace) -> int:
-    results = {}
+def committed_commands(cards: Path) -> list[tuple[str, list[str]]]:
+    """(model, recorded command) of every model card in ``cards``, in :data:`MODELS` order; a
+    card without a command, or with one for another model, is a usage error naming it."""
+    from robot.errors import UsageError
+    from robot.inference import read_card
+
+    found = []
     for model in MODELS:
-        module = importlib.import_module(f"robot.learn.{model}")
-        parser = argparse.ArgumentParser()
-        _common(parser, model)
-        module.add_arguments(parser)
-        sub_args = parser.parse_args(
-            ["--data", str(args.data), "--out", str(args.models_dir / f"{model}.onnx"),
-             "--seed", str(args.seed), "--threads", str(args.threads)]
-        )
-        sub_args.model = model
-        results[model] = module.train(sub_args)
+        path = cards / f"{model}.onnx"
+        if not path.is_file():
+            continue
+        command = read_card(path).training.get("command")
+        if not (isinstance(command, list) and len(command) >= 2 and command[:2] == ["train", model]
+                and all(isinstance(a, str) for a in command)):
+            raise UsageError(f"{path.with_suffix('.json')}: `training.command` must be the `robot train {model} ...` "
+                             f"arguments that made it (a list of strings starting with 'train', {model!r}); "
+                             f"got {command!r}. Retrain it with `robot train {model}` to record them")
+        found.append((model, command))
+    if not found:
+        raise UsageError(f"{cards}: no committed model ({', '.join(f'{m}.onnx' for m in MODELS)}) to regenerate")
+    return found
+
+
+def run_all(args: argparse.Namespace) -> int:
+    from robot.cli import build_parser
+    from robot.inference import MODELS_DIR
+
+    cards = args.cards if args.cards is not None else MODELS_DIR
+    out_dir = args.models_dir if args.models_dir is not None else cards
+    plan = [(model, [*command, "--out", str(out_dir / f"{model}.onnx")]) for model, command in committed_commands(cards)]
+    if args.dry_run:
+        for _, argv in plan:
+            print("robot " + " ".join(shlex.quote(a) for a in argv))
+        return 0
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for model, argv in plan:
+        sub_args = build_parser().parse_args(argv)
+        sub_args.argv = argv
+        results[model] = _train(sub_args)
         if not args.json:
             print(f"{model}: wrote {sub_args.out} ({_brief(results[model])})")
     if args.json:
