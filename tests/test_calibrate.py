@@ -687,6 +687,16 @@ def test_an_interrupted_question_leaves_the_motors_stopped(sim):
 
 def test_ctrl_c_during_a_drive_stops_the_motors_at_once(sim):
     world, motors, runner, loop = sim
+    # asyncio.Runner turns SIGINT into cancelling the drive only over Python's default handler:
+    # make sure no handler left by anything else in this process is in the way
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _ctrl_c_drive(world, motors, runner, loop)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _ctrl_c_drive(world, motors, runner, loop):
     drive = cal.MotorDrive(drive_s=8.0)
     # Ctrl-C 1 s into the straight drive (asyncio.Runner turns it into cancelling the drive)
     operator = ScriptedOperator(on_wait=lambda _m: loop.call_later(1.0, signal.raise_signal, signal.SIGINT))
