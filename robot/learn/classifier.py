@@ -263,11 +263,8 @@ def _augment(torch: Any, x: Any, generator: Any) -> Any:
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
-        count_parameters,
-        export_onnx,
-        finish_card,
+        finish_image_classifier,
         fit_image_classifier,
-        onnx_specs,
         require_torch,
         seed_everything,
     )
@@ -304,37 +301,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         val_x=torch.from_numpy(classifier_input(list(val.images), preprocess)) if val is not None else None,
         val_labels=val.labels if val is not None else None, tag="classifier",
     )
-    exported = torch.nn.Sequential(model, torch.nn.Softmax(dim=1)).eval()
-    report = data.splits[data.report]
-    example = torch.from_numpy(classifier_input(list(report.images[:8]), preprocess))
-    parity = export_onnx(exported, (example,), args.out, input_names=["crop"], output_names=["probabilities"])
-
     from robot.eval.classifier import score_crops
-    from robot.inference import ModelCard, OnnxModel
 
-    inputs, outputs = onnx_specs(args.out)
-    provisional = ModelCard("classifier", "classifier", inputs, outputs, preprocess=preprocess, classes=data.classes)
-    metrics = {
-        "split": data.report,
-        **score_crops(OnnxModel(args.out, threads=args.threads, card=provisional), report, data.classes),
-    }
-    training = {
-        **{k: v for k, v in fitted.items() if k != "history"},
-        "augment": "horizontal flip p=0.5, light gain U(0.75, 1.25); train boxes also jittered by up to 10 %",
-        "seed": args.seed,
-        "threads": args.threads,
-        "history": fitted["history"],
-    }
-    finish_card(
-        args.out,
-        name="classifier",
-        task="classifier",
-        preprocess=preprocess,
-        classes=data.classes,
-        dataset=data.dataset,
-        training=training,
-        parameters=count_parameters(model),
-        metrics=metrics,
-        parity_max_abs=parity,
+    report = data.splits[data.report]
+    return finish_image_classifier(
+        torch, model, torch.from_numpy(classifier_input(list(report.images[:8]), preprocess)), args.out,
+        name="classifier", input_name="crop", preprocess=preprocess, classes=data.classes, dataset=data.dataset,
+        fitted=fitted, augment="horizontal flip p=0.5, light gain U(0.75, 1.25); train boxes also jittered by up to 10 %",
+        seed=args.seed, threads=args.threads, report_split=data.report,
+        score=lambda onnx: score_crops(onnx, report, data.classes),
     )
-    return metrics

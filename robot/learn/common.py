@@ -130,6 +130,44 @@ def fit_image_classifier(
     }
 
 
+def finish_image_classifier(
+    torch: Any,
+    model: Any,
+    example: Any,
+    out: str | Path,
+    *,
+    name: str,
+    input_name: str,
+    preprocess: dict[str, Any],
+    classes: tuple[str, ...] | list[str],
+    dataset: dict[str, Any],
+    fitted: dict[str, Any],
+    augment: str,
+    seed: int,
+    threads: int,
+    report_split: str,
+    score: Any,
+) -> dict[str, Any]:
+    """Export a trained image classifier (``place``, ``classifier``) with a softmax at the end,
+    score it through onnxruntime (``score(model) -> dict`` on the reported split) and write its
+    card; returns the card's metrics. ``fitted`` is what :func:`fit_image_classifier` returned."""
+    exported = torch.nn.Sequential(model, torch.nn.Softmax(dim=1)).eval()
+    parity = export_onnx(exported, (example,), out, input_names=[input_name], output_names=["probabilities"])
+    inputs, outputs = onnx_specs(out)
+    provisional = ModelCard(name, name, inputs, outputs, preprocess=preprocess, classes=tuple(classes))
+    metrics = {"split": report_split, **score(OnnxModel(out, threads=threads, card=provisional))}
+    training = {
+        **{k: v for k, v in fitted.items() if k != "history"},
+        "augment": augment,
+        "seed": seed,
+        "threads": threads,
+        "history": fitted["history"],
+    }
+    finish_card(out, name=name, task=name, preprocess=preprocess, classes=classes, dataset=dataset, training=training,
+                parameters=count_parameters(model), metrics=metrics, parity_max_abs=parity)
+    return metrics
+
+
 def balanced_accuracy(predicted: np.ndarray, true: np.ndarray) -> float:
     """The mean over the classes present in ``true`` of the fraction of them predicted right."""
     present = np.unique(true)

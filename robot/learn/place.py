@@ -209,9 +209,7 @@ def _augment(torch: Any, x: Any, generator: Any) -> Any:
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
-        count_parameters,
-        export_onnx,
-        finish_card,
+        finish_image_classifier,
         fit_image_classifier,
         require_torch,
         seed_everything,
@@ -259,38 +257,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         val_x=torch.from_numpy(place_input(list(val.images), preprocess)) if val is not None else None,
         val_labels=val.labels if val is not None else None, tag="place",
     )
-    exported = torch.nn.Sequential(model, torch.nn.Softmax(dim=1)).eval()
-    report = data.splits[data.report]
-    example = torch.from_numpy(place_input(list(report.images[:4]), preprocess))
-    parity = export_onnx(exported, (example,), args.out, input_names=["image"], output_names=["probabilities"])
-
     from robot.eval.place import score_images
-    from robot.inference import ModelCard, OnnxModel
-    from robot.learn.common import onnx_specs
 
-    inputs, outputs = onnx_specs(args.out)
-    provisional = ModelCard("place", "place", inputs, outputs, preprocess=preprocess, classes=data.classes)
-    metrics = {
-        "split": data.report,
-        **score_images(OnnxModel(args.out, threads=args.threads, card=provisional), report, data.classes),
-    }
-    training = {
-        **{k: v for k, v in fitted.items() if k != "history"},
-        "augment": "horizontal flip p=0.5, light gain U(0.75, 1.25)",
-        "seed": args.seed,
-        "threads": args.threads,
-        "history": fitted["history"],
-    }
-    finish_card(
-        args.out,
-        name="place",
-        task="place",
-        preprocess=preprocess,
-        classes=data.classes,
-        dataset=data.dataset,
-        training=training,
-        parameters=count_parameters(model),
-        metrics=metrics,
-        parity_max_abs=parity,
+    report = data.splits[data.report]
+    return finish_image_classifier(
+        torch, model, torch.from_numpy(place_input(list(report.images[:4]), preprocess)), args.out,
+        name="place", input_name="image", preprocess=preprocess, classes=data.classes, dataset=data.dataset,
+        fitted=fitted, augment="horizontal flip p=0.5, light gain U(0.75, 1.25)",
+        seed=args.seed, threads=args.threads, report_split=data.report,
+        score=lambda onnx: score_images(onnx, report, data.classes),
     )
-    return metrics
