@@ -83,7 +83,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         is_rendered_dataset,
         open_class_folder,
         read_meta,
-        stratified_split,
+        scored_selection,
     )
 
     path = Path(args.model) if args.model else MODELS_DIR / "classifier.onnx"
@@ -111,16 +111,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         split = "test"
     else:
         folder = open_class_folder(data)
-        unknown = [c for c in folder.classes if c not in card.classes]
-        if unknown:
-            raise UsageError(f"--data {data}: class folder(s) {unknown} are not classes of {path} ({list(card.classes)})")
-        indices = np.arange(len(folder.labels))
-        split = "all"
-        if card.dataset.get("layout") == "class-folders" and card.dataset.get("hash") == folder.hash():
-            _, indices = stratified_split(folder.labels, float(card.dataset["holdout"]), int(card.dataset["holdout_seed"]))
-            split = "held-out"
+        indices, split, remap = scored_selection(folder, card, data, path)
         part = folder_crops(folder, indices)
-        remap = np.asarray([card.classes.index(c) for c in folder.classes], np.int64)
         part.labels = remap[part.labels]
     if not len(part):
         raise UsageError(f"--data {data}: no crops to score")

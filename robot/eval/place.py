@@ -58,7 +58,7 @@ def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...]) -> dict[
 
 
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
-    from robot.learn.folders import is_rendered_dataset, open_class_folder, stratified_split
+    from robot.learn.folders import is_rendered_dataset, open_class_folder, scored_selection
     from robot.learn.place import folder_part, rendered_split
 
     path = Path(args.model) if args.model else MODELS_DIR / "place.onnx"
@@ -73,16 +73,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         split = "test"
     else:
         folder = open_class_folder(data)
-        unknown = [c for c in folder.classes if c not in card.classes]
-        if unknown:
-            raise UsageError(f"--data {data}: class folder(s) {unknown} are not classes of {path} ({list(card.classes)})")
-        indices = np.arange(len(folder.labels))
-        split = "all"
-        if card.dataset.get("layout") == "class-folders" and card.dataset.get("hash") == folder.hash():
-            _, indices = stratified_split(folder.labels, float(card.dataset["holdout"]), int(card.dataset["holdout_seed"]))
-            split = "held-out"
+        indices, split, remap = scored_selection(folder, card, data, path)
         part = folder_part(folder, indices, size)
-        remap = np.asarray([card.classes.index(c) for c in folder.classes], np.int64)
         part.labels = remap[part.labels]
     if not len(part):
         raise UsageError(f"--data {data}: no images to score")

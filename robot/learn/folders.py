@@ -137,6 +137,21 @@ def stratified_split(labels: np.ndarray, fraction: float, seed: int) -> tuple[np
     return np.sort(np.asarray(kept, np.int64)), np.sort(np.asarray(held, np.int64))
 
 
+def scored_selection(folder: ClassFolder, card: Any, data: Path, model_path: Path) -> tuple[np.ndarray, str, np.ndarray]:
+    """What ``robot eval`` scores of a class folder for a model whose ``card`` lists its classes:
+    (image indices, split name, folder label -> card class index). The held-out part the model
+    was trained beside when ``data`` is the folder it was trained on (same hash), else every
+    image; a folder class the model does not know is a usage error."""
+    unknown = [c for c in folder.classes if c not in card.classes]
+    if unknown:
+        raise UsageError(f"--data {data}: class folder(s) {unknown} are not classes of {model_path} ({list(card.classes)})")
+    indices, split = np.arange(len(folder.labels)), "all"
+    if card.dataset.get("layout") == "class-folders" and card.dataset.get("hash") == folder.hash():
+        _, indices = stratified_split(folder.labels, float(card.dataset["holdout"]), int(card.dataset["holdout_seed"]))
+        split = "held-out"
+    return indices, split, np.asarray([card.classes.index(c) for c in folder.classes], np.int64)
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB image; a file OpenCV cannot decode is a usage error naming it."""
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
