@@ -119,6 +119,9 @@ class DetectConfig:
     #: a changed group whose outline is this much weaker now than in the background is the
     #: ghost of something that left, and joins the background at once; 0 turns it off
     ghost_ratio: float = field(default=0.5, metadata=_num(0.0, 1.0))
+    #: the ghost test runs on every this many frames of a robot standing still (a ghost stays
+    #: put: it joins the background within this many frames)
+    ghost_every: int = field(default=4, metadata=_num(1, 100))
     #: "still": the block's mean frame-to-frame difference is below this (grey levels)
     still_threshold: float = field(default=3.0, metadata=_num(0.0, 255.0))
     #: the background's block features are refreshed 1/this of the rows per frame
@@ -144,6 +147,11 @@ class DetectConfig:
     hold_s: float = field(default=1.5, metadata=_num(0.0, 10.0, unit="s"))
     #: below this commanded speed (and turn rate x wheel base) the robot counts as still
     still_speed_m_s: float = field(default=0.005, metadata=_num(0.0, 0.5, unit="m/s"))
+    #: appearance cue fused with the change detection: "segment" (the U-Net's obstacle class,
+    #: `[models] dir`/segment.onnx, which needs an "obstacle" class) or "off" (change only)
+    appearance: str = field(default="segment", metadata=_choice("segment", "off"))
+    #: a block joins the changed blocks when this share of its pixels is of the obstacle class
+    appearance_fraction: float = field(default=0.5, metadata=_num(0.05, 1.0))
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,12 @@ One :class:`ObstacleDetector` per camera. Each frame (grey, float32) goes throug
 2. **Changed blocks** (``kernels.detect_changed_blocks``): per 8x8 block the DCT and Haar
    features, the signed mean difference against the reference and the adaptive thresholds
    lambda1..3 and T1 (eqs 4-13), in the mode the config names ("robust" or "literal").
-3. **Obstacles.** Changed blocks below the horizon are grouped (8-connected); a group is an
+3. **The appearance cue** (optional): the U-Net's obstacle class. Against an aligned
+   reference only what stands up from the floor and moves in the image can differ, which on a
+   moving robot is an obstacle's outline, near; the network sees the whole of it. Blocks with
+   ``appearance_fraction`` of their pixels of the obstacle class join the changed blocks, and
+   those pixels join the mask (docs/detection.md).
+4. **Obstacles.** Changed blocks below the horizon are grouped (8-connected); a group is an
    obstacle only if it holds at least ``min_blocks`` blocks and persists: some of its blocks
    were changed in the previous frame too. Inside its blocks the pixel refinement
    (``kernels.refine_mask``) gives a mask, whose lowest row is the ground contact point,
@@ -64,9 +69,10 @@ class Obstacles:
     """What the detector found in the frame taken at ``t``.
 
     ``mode`` is "warming" (background model not ready yet), "static" or "moving";
-    ``changed`` the (BH, BW) block map; ``mask`` the (H, W) uint8 pixel mask of all
-    obstacles; ``ahead_m`` / ``ahead_sigma_m`` the distance from the sonar's face to the
-    nearest obstacle inside the robot's corridor (``None`` if none).
+    ``changed`` the (BH, BW) block map (change and appearance cues); ``mask`` the (H, W) uint8
+    pixel mask of all obstacles, and ``change_mask`` the part of it the change detection found;
+    ``ahead_m`` / ``ahead_sigma_m`` the distance from the sonar's face to the nearest obstacle
+    inside the robot's corridor (``None`` if none).
     """
 
     t: float
@@ -78,10 +84,14 @@ class Obstacles:
     ahead_sigma_m: float = 0.0
     #: consecutive frames (this one included) with an obstacle ahead
     ahead_frames: int = 0
+    change_mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.change_mask is None:
+            object.__setattr__(self, "change_mask", self.mask)
         self.changed.flags.writeable = False
         self.mask.flags.writeable = False
+        self.change_mask.flags.writeable = False
 
 
 class ChangeDetector:
@@ -109,6 +119,8 @@ class ChangeDetector:
         #: consecutive frames each block has been still (see :meth:`_absorb`)
         self._still = np.zeros(self.grid, np.int32)
         self._refresh_row = 0
+        #: frames compared against this background (the ghost test runs on some of them)
+        self._static_frames = 0
         self._sigma_n = 0.0
         self._frames = 0
 
@@ -156,6 +168,7 @@ class ChangeDetector:
             else:
                 self.background = self.ops.background_init(stack)
             self._warmup = []
+            self._static_frames = 0
             self.reference = self.ops.ReferenceState(self.background, self.cfg.mode)
         else:
             assert self.reference is not None
@@ -170,7 +183,8 @@ class ChangeDetector:
             still = self.ops.block_abs_diff(gray, previous) < self.cfg.still_threshold
             self._still = np.where(still, self._still + 1, 0).astype(np.int32)
         changed, mask = self._detect(gray, self.reference, self.background, first_row)
-        if self.cfg.ghost_ratio > 0 and changed.any():
+        self._static_frames += 1
+        if self.cfg.ghost_ratio > 0 and self._static_frames % self.cfg.ghost_every == 1 % self.cfg.ghost_every and changed.any():
             self._drop_ghosts(gray, changed, mask)
         self.ops.background_update(self.background, gray, mask, self.cfg.alpha, self.cfg.alpha_masked)
         if previous is not None and self.cfg.absorb_frames > 0:
@@ -187,8 +201,6 @@ class ChangeDetector:
         n, labels, stats, _c = cv2.connectedComponentsWithStats(changed.astype(np.uint8), connectivity=8)
         if n <= 1:
             return
-        bh, bw = self.grid
-        cur = bg = None
         for g in range(1, n):
             # what something standing in front of the camera leaves behind is large
             if stats[g, cv2.CC_STAT_AREA] < GHOST_MIN_BLOCKS:
@@ -200,12 +212,16 @@ class ChangeDetector:
             ring = (cv2.dilate(blocks.astype(np.uint8), _RING) > 0) & ~changed
             if np.count_nonzero(ring) < 3:
                 continue
-            if cur is None or bg is None:
-                cur = _block_signature(self.ops, gray, bh, bw)
-                bg = _block_signature(self.ops, self.background, bh, bw)
-            around = cur[ring].mean(axis=0)
-            now = np.linalg.norm(cur[blocks].mean(axis=0) - around)
-            before = np.linalg.norm(bg[blocks].mean(axis=0) - around)
+            # the signatures of the group and its ring only: the blocks' bounding box
+            rows, cols = np.flatnonzero((blocks | ring).any(axis=1)), np.flatnonzero((blocks | ring).any(axis=0))
+            window = np.s_[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+            pixels = np.s_[rows[0] * 8 : (rows[-1] + 1) * 8, cols[0] * 8 : (cols[-1] + 1) * 8]
+            cur = _block_signature(self.ops, np.ascontiguousarray(gray[pixels]))
+            bg = _block_signature(self.ops, np.ascontiguousarray(self.background[pixels]))
+            inside, around_blocks = blocks[window], ring[window]
+            around = cur[around_blocks].mean(axis=0)
+            now = np.linalg.norm(cur[inside].mean(axis=0) - around)
+            before = np.linalg.norm(bg[inside].mean(axis=0) - around)
             if now < self.cfg.ghost_ratio * before:
                 cover = np.kron(blocks, np.ones((8, 8), bool))
                 self.background[cover] = gray[cover]
@@ -266,34 +282,69 @@ class ObstacleDetector:
         self._previous_changed = None
         self._ahead_frames = 0
 
-    def process(self, t: float, gray: np.ndarray, motion: PlanarMotion | None) -> Obstacles:
+    def process(
+        self, t: float, gray: np.ndarray, motion: PlanarMotion | None, appearance: np.ndarray | None = None
+    ) -> Obstacles:
         """Detect in ``gray`` ((H, W) float32) taken at ``t``; ``motion`` is the robot's motion
-        on the floor since the previous frame, or ``None`` when it stood still."""
+        on the floor since the previous frame, or ``None`` when it stood still; ``appearance``
+        the (H, W) bool obstacle-class mask of the same frame, or ``None`` (change only)."""
         if gray.shape != self.shape or gray.dtype != np.float32:
             raise ValueError(f"frame must be {self.shape} float32; got {gray.shape} {gray.dtype}")
+        if appearance is not None and (appearance.shape != self.shape or appearance.dtype != np.bool_):
+            raise ValueError(
+                f"appearance mask must be {self.shape} bool; got {appearance.shape} {appearance.dtype}"
+            )
         if motion is None:
             result = self.change.static(gray, first_row=self.first_row)
             mode = "static"
         else:
             result = self.change.moving(gray, floor_homography(self.ground, motion), first_row=self.first_row)
             mode = "moving"
+        held = self._held
+        warm = held is not None and t - held[0] <= self.cfg.hold_s
         if result is None:
-            self._previous_changed = None
-            held = self._held
-            if held is not None and t - held[0] <= self.cfg.hold_s:
-                # a new reference is warming up: what was ahead a moment ago is still there
-                return Obstacles(t, "warming", (), np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8),
-                                 held[1], held[2], held[3])
-            self._ahead_frames = 0
-            return self._empty(t, "warming")
-        changed, mask = result
+            mode = "warming"
+            if appearance is None:
+                self._previous_changed = None
+                if warm:
+                    assert held is not None
+                    # a new reference is warming up: what was ahead a moment ago is still there
+                    return Obstacles(t, mode, (), np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8),
+                                     held[1], held[2], held[3])
+                self._ahead_frames = 0
+                return self._empty(t, mode)
+            # no reference yet, but the appearance cue still sees
+            result = (np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8))
+        changed, change_pixels = result
+        mask = change_pixels
+        if appearance is not None:
+            changed, mask = self._with_appearance(changed, change_pixels, appearance)
         items, obstacle_mask = self._obstacles(changed, mask)
         self._previous_changed = changed
         ahead, sigma = self._nearest_ahead(items)
+        if ahead is None and mode == "warming" and warm:
+            assert held is not None
+            return Obstacles(t, mode, items, changed, obstacle_mask, held[1], held[2], held[3],
+                             change_mask=obstacle_mask & change_pixels)
         self._ahead_frames = self._ahead_frames + 1 if ahead is not None else 0
         if ahead is not None:
             self._held = (t, ahead, sigma, self._ahead_frames)
-        return Obstacles(t, mode, items, changed, obstacle_mask, ahead, sigma, self._ahead_frames)
+        change_mask = obstacle_mask & change_pixels if appearance is not None else obstacle_mask
+        return Obstacles(t, mode, items, changed, obstacle_mask, ahead, sigma, self._ahead_frames,
+                         change_mask=change_mask)
+
+    def _with_appearance(
+        self, changed: np.ndarray, mask: np.ndarray, appearance: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The changed blocks and pixel mask with the obstacle-class pixels below the horizon
+        added: a block joins when ``appearance_fraction`` of its pixels are of the class."""
+        below = appearance.copy()
+        below[: self.first_row * 8] = False
+        h, w = self.shape
+        share = below.reshape(h // 8, 8, w // 8, 8).mean(axis=(1, 3))
+        blocks = share >= self.cfg.appearance_fraction
+        pixels = below & np.kron(blocks, np.ones((8, 8), bool))
+        return changed | blocks, np.where(pixels, np.uint8(255), mask)
 
     def _empty(self, t: float, mode: str) -> Obstacles:
         return Obstacles(t, mode, (), np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8))
@@ -350,7 +401,8 @@ class ObstacleDetector:
 
 
 
-def _block_signature(ops: Any, x: np.ndarray, bh: int, bw: int) -> np.ndarray:
-    """Per block: its mean grey level and its seven DCT/DWT band features, (BH, BW, 8)."""
-    means = cv2.resize(x, (bw, bh), interpolation=cv2.INTER_AREA)
+def _block_signature(ops: Any, x: np.ndarray) -> np.ndarray:
+    """Per block of ``x`` ((H, W), multiples of 8): its mean grey level and its seven DCT/DWT
+    band features, (H/8, W/8, 8)."""
+    means = cv2.resize(x, (x.shape[1] // 8, x.shape[0] // 8), interpolation=cv2.INTER_AREA)
     return np.concatenate([means[..., None], ops.block_features(x, "robust").ev], axis=-1)
