@@ -5,6 +5,8 @@ Tasks (rates from ``[loop]``):
 ``camera``   takes the newest frame the driver delivered and publishes it
 ``sonar``    pings, publishes the reading, and applies the range rules at once (fast stop)
 ``path``     finds the tape in the newest frame (compute pool)
+``detect``   obstacle detection on every frame (compute pool), with the U-Net's obstacle class
+             as its appearance cue; the U-Net runs once per frame for both (``segment`` job)
 ``control``  safety verdict, arbiter, wheel duties to the motors (critical)
 ``watchdog`` checks the loop's own health (critical); the systemd watchdog is fed from here
 
@@ -36,6 +38,8 @@ from robot.state import Board, Command, SafetyVerdict
 
 if TYPE_CHECKING:
     from robot.perception.place import PlaceClassifier
+    from robot.perception.segment import Segmentation, Segmenter
+    from robot.state import Frame
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +75,23 @@ def path_follower(cfg: Config, ground: GroundPlane) -> ColourPathFollower:
         model = OnnxModel(model_path(cfg, "segment"), threads=cfg.models.threads)
         return SegmentPathFollower(cfg.path, ground, model, **kwargs)
     return ColourPathFollower(cfg.path, ground, **kwargs)
+
+
+def segmenter(cfg: Config, follower: ColourPathFollower) -> tuple[Segmenter | None, int | None]:
+    """The segmentation network shared by the path follower and the obstacle detector, and
+    the index of its obstacle class when ``[detect] appearance = "segment"`` (a model without
+    one stops start-up naming the file and its classes)."""
+    from robot.perception.segment import SegmentPathFollower
+
+    net = follower.segmenter if isinstance(follower, SegmentPathFollower) else None
+    if cfg.detect.appearance != "segment":
+        return net, None
+    if net is None:
+        from robot.inference import OnnxModel, model_path
+        from robot.perception.segment import Segmenter
+
+        net = Segmenter(OnnxModel(model_path(cfg, "segment"), threads=cfg.models.threads))
+    return net, net.require_obstacle_class('`[detect] appearance = "segment"`')
 
 
 def place_classifier(cfg: Config) -> PlaceClassifier | None:
@@ -109,6 +130,9 @@ class Firmware:
         self.arbiter = Arbiter(cfg.control)
         ground = ground_plane(cfg)
         self.follower = path_follower(cfg, ground)
+        self.segmenter, self._obstacle_class = segmenter(cfg, self.follower)
+        #: the newest frame's segmentation job, shared by the path and detect tasks
+        self._segment_job: tuple[int, asyncio.Future[Segmentation]] | None = None
         self.place = place_classifier(cfg)
         self.detector = ObstacleDetector(
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
@@ -186,7 +210,14 @@ class Firmware:
         if frame is None or frame.seq == self._last_path_seq:
             return
         self._last_path_seq = frame.seq
-        estimate = await self.runtime.compute("path", self.follower.estimate, frame)
+        follower = self.follower
+        if self.segmenter is not None and hasattr(follower, "estimate_segmented") and not frame_is_dark(
+            frame, self.cfg.safety.black_frame_luma
+        ):
+            segmentation = await self._segmentation(frame)
+            estimate = await self.runtime.compute("path", follower.estimate_segmented, frame, segmentation)
+        else:
+            estimate = await self.runtime.compute("path", follower.estimate, frame)
         now = self.runtime.now()
         self.board.path = estimate
         tick.input_age("frame", now - frame.t)
@@ -222,7 +253,8 @@ class Firmware:
             if motion is None:
                 self.detector.reset()
                 return
-        obstacles = await self.runtime.compute("detect", self._detect_frame, frame, motion)
+        segmentation = await self._segmentation(frame) if self._obstacle_class is not None else None
+        obstacles = await self.runtime.compute("detect", self._detect_frame, frame, motion, segmentation)
         now = self.runtime.now()
         self.board.obstacles = obstacles
         tick.input_age("frame", now - frame.t)
@@ -232,21 +264,34 @@ class Firmware:
         if reasons and self.board.wheels is not None and not self.board.wheels.is_stop:
             self._emergency_stop(now, reasons[0])
 
-    def _detect_frame(self, frame, motion):  # type: ignore[no-untyped-def]
+    def _detect_frame(self, frame, motion, segmentation):  # type: ignore[no-untyped-def]
         import numpy as np
 
-        return self.detector.process(frame.t, frame.gray.astype(np.float32), motion)
+        appearance = None
+        if segmentation is not None and self._obstacle_class is not None:
+            appearance = segmentation.mask(self._obstacle_class)
+        return self.detector.process(frame.t, frame.gray.astype(np.float32), motion, appearance)
+
+    async def _segmentation(self, frame: Frame) -> Segmentation:
+        """This frame's segmentation: one ``segment`` job per frame, whichever task asks first."""
+        assert self.segmenter is not None
+        job = self._segment_job
+        if job is None or job[0] != frame.seq:
+            job = (frame.seq, asyncio.ensure_future(self.runtime.compute("segment", self.segmenter.segment, frame)))
+            self._segment_job = job
+        # shielded: a task cancelled while waiting does not cancel the job the other one awaits
+        return await asyncio.shield(job[1])
 
     def _fuse(self) -> None:
         """Eq 14: the sonar reading with the camera's nearest obstacle ahead."""
         reading = self.board.range
         if reading is None:
             return
-        obstacles = self.board.obstacles
         camera_m = camera_t = None
         sigma = 0.0
-        if obstacles is not None and obstacles.ahead_m is not None:
-            camera_m, camera_t, sigma = obstacles.ahead_m, obstacles.t, obstacles.ahead_sigma_m
+        confirmed = self.safety.confirmed_camera(self.board)
+        if confirmed is not None:
+            camera_m, camera_t, sigma = confirmed
         self.board.fused = fuse_range(
             reading, camera_m, sigma, camera_t, max_camera_age_s=self.safety.frame_stale_s
         )

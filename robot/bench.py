@@ -43,7 +43,8 @@ def bench_tasks(*, world: str, duration_s: float, seed: int, write: Path | None)
             "loop_p99_ms": cost.loop_quantiles[-1] if cost.loop_quantiles else 0.0,
             "compute_ms": cost.compute_ms,
             "compute_p99_ms": cost.compute_quantiles[-1] if cost.compute_quantiles else 0.0,
-            "steps": len(loop_s),
+            # a compute job of its own (the shared segmentation) has no loop step: count its jobs
+            "steps": len(loop_s) or len(compute_s),
         }
     model = CostModel(tasks=tasks, source="bench")
     if write is not None:

@@ -137,6 +137,9 @@ class DetectConfig:
     #: an obstacle's mask spans at least this many rows and holds this many pixels
     min_height_px: int = field(default=8, metadata=_num(1, 480))
     min_pixels: int = field(default=64, metadata=_num(1, 100000))
+    #: ... and at least the rows an object this tall standing at its contact point would span
+    #: (a dark seam or a shadow on the floor has no height; near the robot a few rows are not one)
+    min_height_m: float = field(default=0.03, metadata=_num(0.0, 1.0, unit="m"))
     #: obstacles farther than this (from the sonar's face) are not reported ahead
     max_range_m: float = field(default=3.0, metadata=_num(0.2, 20.0, unit="m"))
     #: margin added to the robot's half width for the corridor it sweeps

@@ -200,6 +200,20 @@ class GroundPlane:
         scale = np.where(below, self.height_m / np.where(below, -ray_z, 1.0), np.nan)
         return self.x_offset_m + scale * ray_x, scale * ray_y, below
 
+    def point_to_pixel(self, x_m: float, y_m: float, z_m: float = 0.0) -> tuple[float, float] | None:
+        """Pixel (u, v) of the ideal pinhole image (OpenCV's pixel-centre convention, as
+        :meth:`pixel_to_floor` inverts) where the point (x ahead, y left, z up) of the robot
+        frame is seen; ``None`` behind the camera."""
+        cam = self.camera
+        s, c = math.sin(math.radians(self.pitch_deg)), math.cos(math.radians(self.pitch_deg))
+        dx, dy, dz = x_m - self.x_offset_m, y_m, z_m - self.height_m
+        forward = c * dx - s * dz
+        if forward <= 1e-9:
+            return None
+        right = -dy
+        down = -s * dx - c * dz
+        return cam.cx + cam.fx * right / forward - 0.5, cam.cy + cam.fy * down / forward - 0.5
+
     def floor_maps(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel floor x and y (NaN above the horizon), shape (H, W), float32."""
         v, u = np.mgrid[0 : self.camera.height_px, 0 : self.camera.width_px]

@@ -92,6 +92,16 @@ class Safety:
             self._camera_stop_until = now + self.cfg.camera_hold_s
         return now < self._camera_stop_until
 
+    def confirmed_camera(self, board: Board) -> tuple[float, float, float] | None:
+        """The camera's nearest obstacle ahead as (distance from the sonar's face, frame time,
+        sigma) once seen in ``confirm_frames`` consecutive frames, else ``None``: what the
+        fusion with the sonar may use (an unconfirmed one must not stop the robot that way
+        either)."""
+        obstacles = board.obstacles
+        if obstacles is None or obstacles.ahead_m is None or obstacles.ahead_frames < self.confirm_frames:
+            return None
+        return float(obstacles.ahead_m), obstacles.t, float(obstacles.ahead_sigma_m)
+
     def camera_ahead_m(self, now: float, board: Board) -> float | None:
         """The camera's nearest obstacle ahead (from the sonar's face), if fresh."""
         obstacles = board.obstacles

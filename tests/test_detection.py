@@ -181,6 +181,72 @@ def test_still_robot_sees_nothing_in_noise_and_a_moving_robot_nothing_on_a_flat_
     assert changed_blocks <= 10  # a few border blocks at most, no flood
 
 
+def box_on_floor(x_m: float, half_width_m: float, height_px: int) -> tuple[slice, slice]:
+    """Rows and columns of an upright box whose front face stands on the floor x_m ahead."""
+    u0, v_base = floor_pixel(x_m, half_width_m)
+    u1, _ = floor_pixel(x_m, -half_width_m)
+    return slice(int(v_base) - height_px, int(v_base) + 1), slice(int(u0), int(u1))
+
+
+def test_a_moving_robot_sees_a_uniform_obstacle_whole_with_the_appearance_cue():
+    """Against the aligned previous frame a uniform box's face does not change; the appearance
+    cue (an obstacle-class mask) gives it whole, with its distance from its lowest row."""
+    cfg = DetectConfig()
+    rng = np.random.default_rng(6)
+    floor = textured_floor(7)
+    rows, cols = box_on_floor(0.7, 0.1, 40)
+    scene = floor.copy()
+    scene[rows, cols] = 200.0  # the same scene every frame: its face shifts by less than a pixel
+    cue = np.zeros((240, 320), bool)
+    cue[rows, cols] = True
+    motion = PlanarMotion(0.005, 0.0, 0.0)
+    plain = ObstacleDetector(cfg, GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    fused = ObstacleDetector(cfg, GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    for k in range(4):
+        alone = plain.process(k / 30, noisy(scene, rng), motion)
+        both = fused.process(k / 30, noisy(scene, rng), motion, cue)
+    assert both.mode == alone.mode == "moving"
+    box_pixels = np.count_nonzero(cue[fused.first_row * 8 :])
+    assert box_pixels > 2000
+    assert np.count_nonzero(alone.mask) < 0.2 * box_pixels  # its outline at most
+    assert np.count_nonzero(both.mask & cue) >= 0.9 * box_pixels
+    assert not (both.change_mask & ~both.mask).any()  # the change part is part of the output
+    assert len(both.items) == 1 and both.items[0].floor is not None
+    assert both.items[0].floor.distance_m == pytest.approx(0.7 - 0.09, abs=0.03)
+    assert both.ahead_m == pytest.approx(0.7 - 0.09, abs=0.03)
+
+
+def test_the_appearance_cue_counts_below_the_horizon_only_persists_and_sees_while_warming():
+    cfg = DetectConfig(background_frames=10)
+    detector = ObstacleDetector(cfg, GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    rng = np.random.default_rng(8)
+    floor = textured_floor(9)
+    above = np.zeros((240, 320), bool)
+    above[: detector.first_row * 8, 100:200] = True  # wall or sky: never an obstacle
+    assert not detector.process(0.0, noisy(floor, rng), None, above).changed.any()
+    rows, cols = box_on_floor(0.5, 0.08, 30)
+    cue = np.zeros((240, 320), bool)
+    cue[rows, cols] = True
+    first = detector.process(1 / 30, noisy(floor, rng), None, cue)
+    assert first.mode == "warming" and first.changed.any() and not first.items  # one frame is not enough
+    second = detector.process(2 / 30, noisy(floor, rng), None, cue)
+    assert second.mode == "warming" and len(second.items) == 1  # the background is not ready, the cue sees
+    assert second.ahead_m == pytest.approx(0.5 - 0.09, abs=0.03)
+    assert not second.change_mask.any()
+    sparse = np.zeros((240, 320), bool)
+    sparse[rows, cols] = rng.uniform(size=cue[rows, cols].shape) < 0.3  # under half of each block
+    assert not detector.process(3 / 30, noisy(floor, rng), None, sparse).changed.any()
+
+
+def test_a_bad_appearance_mask_is_refused():
+    detector = ObstacleDetector(DetectConfig(), GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    floor = textured_floor()
+    with pytest.raises(ValueError, match=r"appearance mask must be \(240, 320\) bool; got \(240, 320\) uint8"):
+        detector.process(0.0, floor, None, np.zeros((240, 320), np.uint8))
+    with pytest.raises(ValueError, match=r"appearance mask must be \(240, 320\) bool; got \(120, 160\) bool"):
+        detector.process(0.0, floor, None, np.zeros((120, 160), bool))
+
+
 def test_ghost_of_an_object_that_left_is_absorbed():
     cfg = DetectConfig(background_frames=10, absorb_frames=15)
     detector = ChangeDetector(cfg, (240, 320))
@@ -277,3 +343,33 @@ def test_malformed_cdnet_folders_name_the_file(tmp_path, breakage, message, caps
 def test_not_a_folder_is_a_usage_error(tmp_path):
     with pytest.raises(DatasetError, match="not a folder"):
         load_cdnet(tmp_path / "missing")
+
+
+@pytest.mark.parametrize(("u", "v"), [(160.0, 200.0), (20.0, 230.0), (300.0, 90.0)])
+def test_point_to_pixel_inverts_pixel_to_floor_and_rises_with_height(u, v):
+    x, y, below = GROUND.pixel_to_floor(np.array([u]), np.array([v]))
+    assert below[0]
+    back = GROUND.point_to_pixel(float(x[0]), float(y[0]))
+    assert back == pytest.approx((u, v), abs=1e-6)
+    _u, v_up = GROUND.point_to_pixel(float(x[0]), float(y[0]), 0.03)
+    assert v_up < v  # 3 cm up is higher in the image
+    assert GROUND.point_to_pixel(-1.0, 0.0) is None  # behind the camera
+
+
+def test_a_flat_patch_near_the_robot_is_no_obstacle_however_it_is_seen():
+    """A seam or shadow a few rows tall close to the robot is lower than min_height_m there."""
+    rng = np.random.default_rng(10)
+    floor = textured_floor(11)
+    u0, v = floor_pixel(0.3, 0.05)
+    u1, _ = floor_pixel(0.3, -0.05)
+    patch = np.zeros((240, 320), bool)
+    patch[int(v) - 12 : int(v) + 1, int(u0) : int(u1)] = True  # 13 rows: about a centimetre up there
+    top = GROUND.point_to_pixel(0.3, 0.0, 0.03)
+    assert top is not None and v - top[1] > 20  # 3 cm at 0.3 m spans more than 20 rows
+    found = {}
+    for min_height_m in (0.03, 0.0):
+        detector = ObstacleDetector(DetectConfig(min_height_m=min_height_m), GROUND, sonar_x_m=0.09, half_width_m=0.09)
+        for k in range(3):
+            out = detector.process(k / 30, noisy(floor, rng), PlanarMotion(0.005, 0.0, 0.0), patch)
+        found[min_height_m] = len(out.items)
+    assert found == {0.03: 0, 0.0: 1}

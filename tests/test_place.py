@@ -307,7 +307,8 @@ def test_the_firmware_runs_the_room_classifier_at_its_rate_and_reports_the_room(
 
     _, model, _ = trained
     cfg = tmp_path / "robot.toml"
-    cfg.write_text(f'[models]\ndir = "{model.parent}"\nplace = "on"\npath_follower = "colour"\n[loop]\nplace_hz = 4.0\n')
+    cfg.write_text(f'[models]\ndir = "{model.parent}"\nplace = "on"\npath_follower = "colour"\n[loop]\nplace_hz = 4.0\n'
+                   '[detect]\nappearance = "off"\n')
     run = run_sim(SimOptions(world="office", duration_s=3.0, seed=1, progress=False, plots=False, config=[cfg]),
                   stream=io.StringIO())
     estimates = run.recorder.get("place")
@@ -318,7 +319,8 @@ def test_the_firmware_runs_the_room_classifier_at_its_rate_and_reports_the_room(
     assert run.firmware.loop.tasks["place"].stats.overruns == 0
 
     missing = tmp_path / "missing.toml"
-    missing.write_text(f'[models]\ndir = "{tmp_path / "nowhere"}"\nplace = "on"\npath_follower = "colour"\n')
+    missing.write_text(f'[models]\ndir = "{tmp_path / "nowhere"}"\nplace = "on"\npath_follower = "colour"\n'
+                       '[detect]\nappearance = "off"\n')
     with pytest.raises((ModelError, UsageError), match="nowhere/place.onnx"):
         run_sim(SimOptions(world="office", duration_s=1.0, seed=1, progress=False, plots=False, config=[missing]),
                 stream=io.StringIO())
@@ -331,6 +333,7 @@ def test_the_service_status_reports_the_room_the_classifier_sees(trained: tuple[
 
     _, model, _ = trained
     cfg = service_config(tmp_path).replace("models", dir=str(model.parent), place="on", path_follower="colour")
+    cfg = cfg.replace("detect", appearance="off")  # the folder holds the place model only
     classes = json.loads(model.with_suffix(".json").read_text())["classes"]
     with ThreadService(cfg):
         time.sleep(1.5)

@@ -100,3 +100,27 @@ def test_speed_cap_slows_towards_the_stop_distance(safety):
     caps = [safety.check(10.0, healthy_board(range_m=r), tasks(), True).speed_cap_m_s for r in (2.0, 0.6, 0.4, 0.3)]
     assert caps == sorted(caps, reverse=True)
     assert caps[-1] == pytest.approx(ControlConfig().slow_m_s, abs=0.03)
+
+
+def test_an_unconfirmed_camera_obstacle_is_not_fused_with_the_sonar(safety):
+    from robot.perception.obstacles import Obstacles
+    from robot.perception.ranging import fuse_range
+
+    board = healthy_board(range_m=1.5)
+
+    def seen(frames):
+        board.obstacles = Obstacles(9.99, "moving", (), np.zeros((30, 40), bool), np.zeros((240, 320), np.uint8),
+                                    0.12, 0.01, frames)
+
+    for frames, expected in ((1, None), (2, None), (3, (0.12, 9.99, 0.01))):
+        seen(frames)
+        assert safety.confirmed_camera(board) == expected
+    # the firmware's fusion (eq 14) with what it may use: one frame's obstacle leaves the sonar's 1.5 m
+    seen(1)
+    assert fuse_range(board.range, None, 0.0, None, max_camera_age_s=0.2).range_m == 1.5
+    assert not safety.check(10.0, board, tasks(), True).stop
+    seen(3)
+    m, t, sigma = safety.confirmed_camera(board)
+    board.fused = fuse_range(board.range, m, sigma, t, max_camera_age_s=0.2)
+    assert board.fused.range_m == pytest.approx(0.12) and "camera" in board.fused.sources
+    assert safety.check(10.0, board, tasks(), True).reasons == ("obstacle",)

@@ -171,13 +171,17 @@ def test_folder_split_is_seeded_and_classes_follow_the_label_map(tmp_path: Path)
 def test_robot_dataset_maps_tape_to_path_and_keeps_its_splits(tmp_path: Path) -> None:
     root = write_tiny_dataset(tmp_path / "ds", frames_per_world=2)  # the real renderer
     data = learn.open_segment_data(root)
-    assert data.classes == ("other", "floor", "path") and data.path_index == 2
+    assert data.classes == learn.ROBOT_CLASSES == ("other", "floor", "path", "wall", "obstacle")
+    assert data.path_index == 2
     assert {k: len(v) for k, v in data.splits.items()} == {"train": 2, "val": 2, "test": 2}
     assert all(p.name.startswith("test/clutter-s0/") for p in data.splits["test"])
     rgb, cls = learn.read_pair(data.splits["train"][0], data.lut)
     ids = cv2.imread(str(data.splits["train"][0].label), cv2.IMREAD_UNCHANGED)
     assert rgb.shape == (240, 320, 3) and np.array_equal(cls == 2, ids == 2) and np.array_equal(cls == 1, ids == 1)
-    assert np.all(cls[(ids != 1) & (ids != 2)] == 0)  # walls, obstacles, background: "other"
+    assert np.array_equal(cls == 3, ids == 3)  # walls
+    assert np.array_equal(cls == 4, ids >= 5)  # every obstacle class: "obstacle"
+    assert np.all(cls[(ids == 0) | (ids == 4)] == 0)  # background, the robot: "other"
+    assert list(data.lut[:10]) == [0, 1, 2, 3, 0, 4, 4, 4, 4, 4]  # the label ids of drivers.sim.mjcf.LABELS
     (tmp_path / "ds" / "dataset.json").write_text(json.dumps({"format": "something-else"}))
     with pytest.raises(UsageError, match="`format` must be 'robot-dataset/1'; got 'something-else'"):
         learn.open_segment_data(tmp_path / "ds")
@@ -189,8 +193,8 @@ def test_train_exports_checked_onnx_with_card_and_eval_reproduces_its_figures(tm
     out = tmp_path / "seg.onnx"
     metrics = learn.train(train_args(data, out, *TINY))
     card = read_card(out)
-    assert card.task == "segmentation" and card.classes == ("other", "floor", "path")
-    assert card.inputs[0].shape == ("batch", 3, 48, 64) and card.outputs[0].shape == ("batch", 3, 48, 64)
+    assert card.task == "segmentation" and card.classes == ("other", "floor", "path", "wall", "obstacle")
+    assert card.inputs[0].shape == ("batch", 3, 48, 64) and card.outputs[0].shape == ("batch", 5, 48, 64)
     assert card.preprocess["path_class"] == "path" and card.preprocess["size"] == [64, 48]
     assert card.training["onnx_parity_max_abs"] <= 1e-4 and len(card.training["history"]) == 2
     assert card.latency_ms["threads_1"]["median"] > 0 and card.dataset["frames"]["test"] == 4
@@ -299,3 +303,27 @@ def test_follower_refuses_a_model_that_is_not_a_path_segmenter(tmp_path: Path) -
     write_card(model.path, ModelCard(**{**card.__dict__, "preprocess": {**card.preprocess, "path_class": "tape"}}))
     with pytest.raises(ModelError, match=r"preprocess.path_class 'tape' is not one of the card's classes"):
         SegmentPathFollower(cfg.path, ground_plane(cfg), OnnxModel(model.path), lookahead_m=0.35, black_luma=8)
+
+
+def test_the_detector_shares_the_followers_network_and_needs_its_obstacle_class(tmp_path: Path) -> None:
+    from robot.app import path_follower, segmenter
+
+    model = blue_model(tmp_path / "segment.onnx")  # classes other, floor, path
+    cfg = Config().replace("models", dir=str(tmp_path))
+    follower = path_follower(cfg, ground_plane(cfg))
+    with pytest.raises(ModelError, match=(
+        r"segment.onnx: `\[detect\] appearance = \"segment\"` needs a segmentation model with an 'obstacle' "
+        r"class; its classes are \['other', 'floor', 'path'\]"
+    )):
+        segmenter(cfg, follower)
+    net, index = segmenter(cfg.replace("detect", appearance="off"), follower)
+    assert net is follower.segmenter and index is None  # the follower's network, no cue
+    card = read_card(model.path)
+    write_card(model.path, ModelCard(**{**card.__dict__, "classes": ("other", "obstacle", "path")}))
+    colour = path_follower(cfg.replace("models", path_follower="colour"), ground_plane(cfg))
+    net, index = segmenter(cfg.replace("models", path_follower="colour"), colour)
+    assert net is not None and index == 1  # loaded for the detector alone
+    frame = frame_of(render(cfg, 0.0)[0], t=2.5)
+    seg = net.segment(frame)
+    assert (seg.t, seg.seq, seg.size) == (2.5, frame.seq, (320, 240))
+    assert seg.mask(1).shape == (240, 320) and seg.mask(1).dtype == bool

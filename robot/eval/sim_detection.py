@@ -8,7 +8,9 @@ the simulator renders the segmentation labels at the same instant, which gives:
   block when at least half its pixels are labelled as an obstacle (any obstacle class);
   detected when at least half its pixels are in the detector's obstacle mask. Blocks that are
   mostly wall are not scored either way (a wall is no obstacle class, but the robot cannot
-  drive through it either); floor and tape blocks are negatives.
+  drive through it either); floor and tape blocks are negatives. ``blocks`` scores the
+  detector's output (change detection with the appearance cue when ``[detect] appearance``
+  is on), ``blocks_change`` the part of it the change detection found.
 * **Paper 000, Table II**: the detector against OpenCV's KAZE, Harris and Shi-Tomasi
   (good-features-to-track) feature detectors on the same frames and region. Each method's
   points per frame (ours: the centres of its detected obstacle blocks); *accuracy* is the
@@ -17,11 +19,16 @@ the simulator renders the segmentation labels at the same instant, which gives:
   in the frame before, averaged over the frames where both have points; *tracked* is the
   fraction of the previous frame's points that pyramidal Lucas-Kanade flow carries onto a
   point detected in the current frame (within 3 px), the stability the paper's "tracking"
-  refers to.
+  refers to. ``dctdwt`` is the change detection's blocks, ``dctdwt+segment`` the detector's
+  output with the appearance cue.
+* **Camera stops**: the obstacle stops of the drive (``safety:obstacle``) for which the
+  sonar's newest reading was clear (a valid echo beyond the stop distance): the camera saw
+  what the sonar did not, below or beside its cone. Collisions are counted beside them.
 """
 
 from __future__ import annotations
 
+import bisect
 import io
 from dataclasses import dataclass, field
 from typing import Any
@@ -110,76 +117,112 @@ def evaluate_world(world: str, *, duration_s: float = 40.0, seed: int = 0) -> di
     first_row = detector.first_row
     roi = np.zeros(detector.shape, np.uint8)
     roi[first_row * 8 :] = 255
-    tp = fp = fn = 0
-    by_mode: dict[str, list[int]] = {}
+    totals = {"blocks": _Counts(), "blocks_change": _Counts()}
+    by_mode: dict[str, _Counts] = {}
     modes: dict[str, int] = {}
-    ours = _Points()
-    baselines = {name: _Points() for name in BASELINES}
+    table = {name: _Points() for name in ("dctdwt", "dctdwt+segment", *BASELINES)}
     prev_gray: np.ndarray | None = None
+    # while a background warms up only the appearance cue sees: those frames count when it is on
+    sees_warming = run.firmware.cfg.detect.appearance != "off"
     for t, obstacles in run.recorder.get("obstacles"):
         entry = frames.get(round(t, 6))
         if entry is None:
             continue
         gray, labels = entry
         modes[obstacles.mode] = modes.get(obstacles.mode, 0) + 1
-        if obstacles.mode == "warming":
+        if obstacles.mode == "warming" and not sees_warming:
             prev_gray = gray
             continue
         truth = _block_fraction(labels >= _FIRST_OBSTACLE) >= 0.5
-        wall = _block_fraction(labels == _WALL) >= 0.5
-        detected = _block_fraction(obstacles.mask > 0) >= 0.5
-        scored = ~wall
+        scored = _block_fraction(labels == _WALL) < 0.5
         scored[:first_row] = False
-        counts = (
-            int(np.count_nonzero(detected & truth & scored)),
-            int(np.count_nonzero(detected & ~truth & scored)),
-            int(np.count_nonzero(~detected & truth & scored)),
-        )
-        tp, fp, fn = tp + counts[0], fp + counts[1], fn + counts[2]
-        acc = by_mode.setdefault(obstacles.mode, [0, 0, 0])
-        for i, n in enumerate(counts):
-            acc[i] += n
-        rows, cols = np.nonzero(detected & scored)
-        ours.add(np.stack([cols * 8 + 4, rows * 8 + 4], axis=1).astype(np.float32), labels, prev_gray, gray)
-        for name, points in baselines.items():
-            points.add(_baseline_points(name, gray, roi), labels, prev_gray, gray)
+        for key, mask in (("blocks", obstacles.mask), ("blocks_change", obstacles.change_mask)):
+            detected = _block_fraction(mask > 0) >= 0.5
+            totals[key].add(detected, truth, scored)
+            if key == "blocks":
+                by_mode.setdefault(obstacles.mode, _Counts()).add(detected, truth, scored)
+            name = "dctdwt+segment" if key == "blocks" else "dctdwt"
+            rows, cols = np.nonzero(detected & scored)
+            table[name].add(np.stack([cols * 8 + 4, rows * 8 + 4], axis=1).astype(np.float32), labels, prev_gray, gray)
+        for name in BASELINES:
+            table[name].add(_baseline_points(name, gray, roi), labels, prev_gray, gray)
         prev_gray = gray
-    precision = tp / (tp + fp) if tp + fp else 0.0
-    recall = tp / (tp + fn) if tp + fn else 0.0
-    table = {"dctdwt": ours.figures(), **{name: p.figures() for name, p in baselines.items()}}
     return {
+        **_stops(run),
         "world": run.spec.name,
         "duration_s": duration_s,
         "seed": seed,
+        "appearance": run.firmware.cfg.detect.appearance,
         "distance_m": round(run.world.distance_m, 3),
         "frames": sum(modes.values()),
         "modes": modes,
-        "blocks": {
-            "precision": round(precision, 4),
-            "recall": round(recall, 4),
-            "f": round(2 * precision * recall / (precision + recall), 4) if precision + recall else 0.0,
-            "tp": tp, "fp": fp, "fn": fn,
-        },
-        "blocks_by_mode": {
-            mode: {"precision": round(a / (a + b), 4) if a + b else None, "recall": round(a / (a + c), 4) if a + c else None,
-                   "tp": a, "fp": b, "fn": c}
-            for mode, (a, b, c) in by_mode.items()
-        },
-        "table2": table,
+        **{key: counts.figures() for key, counts in totals.items()},
+        "blocks_by_mode": {mode: counts.figures() for mode, counts in by_mode.items()},
+        "table2": {name: points.figures() for name, points in table.items()},
     }
 
 
+def _stops(run: Any) -> dict[str, Any]:
+    """The drive's obstacle stops, and those the sonar's newest reading did not call for."""
+    from robot.state import RangeState
+
+    threshold = run.firmware.cfg.safety.stop_distance_m
+    readings = run.recorder.get("range")
+    times = [t for t, _r in readings]
+    stops = [t for t, reason in run.firmware.stop_events if reason == "safety:obstacle"]
+    camera = 0
+    for t in stops:
+        i = bisect.bisect_right(times, t) - 1
+        if i >= 0:
+            reading = readings[i][1]
+            if reading.state is RangeState.VALID and reading.range_m is not None and reading.range_m >= threshold:
+                camera += 1
+    return {
+        "stops": {"obstacle": len(stops), "camera_only": camera, "collisions": len(run.world.collisions)},
+    }
+
+
+@dataclass
+class _Counts:
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+
+    def add(self, detected: np.ndarray, truth: np.ndarray, scored: np.ndarray) -> None:
+        self.tp += int(np.count_nonzero(detected & truth & scored))
+        self.fp += int(np.count_nonzero(detected & ~truth & scored))
+        self.fn += int(np.count_nonzero(~detected & truth & scored))
+
+    def figures(self) -> dict[str, Any]:
+        p = self.tp / (self.tp + self.fp) if self.tp + self.fp else 0.0
+        r = self.tp / (self.tp + self.fn) if self.tp + self.fn else 0.0
+        return {
+            "precision": round(p, 4), "recall": round(r, 4),
+            "f": round(2 * p * r / (p + r), 4) if p + r else 0.0,
+            "tp": self.tp, "fp": self.fp, "fn": self.fn,
+        }
+
+
 def format_world_result(result: dict[str, Any]) -> str:
-    b = result["blocks"]
     lines = [
-        f"{result['world']}: {result['frames']} frames ({result['modes']}), {result['distance_m']} m driven",
-        f"  blocks: precision {b['precision']:.4f}  recall {b['recall']:.4f}  F {b['f']:.4f}"
-        f"  (tp {b['tp']}, fp {b['fp']}, fn {b['fn']})",
-        "  Table II    accuracy  ratio sequence  tracked  points",
+        f"{result['world']}: {result['frames']} frames ({result['modes']}), {result['distance_m']} m driven, "
+        f"appearance cue {result['appearance']}",
+    ]
+    for key, what in (("blocks", "blocks"), ("blocks_change", "  change only")):
+        b = result[key]
+        lines.append(
+            f"  {what}: precision {b['precision']:.4f}  recall {b['recall']:.4f}  F {b['f']:.4f}"
+            f"  (tp {b['tp']}, fp {b['fp']}, fn {b['fn']})"
+        )
+    stops = result["stops"]
+    lines += [
+        f"  obstacle stops: {stops['obstacle']}, of them for what the sonar did not see: {stops['camera_only']};"
+        f" collisions: {stops['collisions']}",
+        "  Table II       accuracy  ratio sequence  tracked  points",
     ]
     for name, row in result["table2"].items():
         def fmt(v: Any) -> str:
             return "-" if v is None else f"{v:.4f}"
 
-        lines.append(f"  {name:<11} {fmt(row['accuracy']):>8}  {fmt(row['ratio_sequence']):>14}  {fmt(row['tracked']):>7}  {row['points']:>6}")
+        lines.append(f"  {name:<14} {fmt(row['accuracy']):>8}  {fmt(row['ratio_sequence']):>14}  {fmt(row['tracked']):>7}  {row['points']:>6}")
     return "\n".join(lines)

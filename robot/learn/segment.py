@@ -32,9 +32,12 @@ import numpy as np
 
 from robot.errors import UsageError
 
-#: classes of a model trained on a robot dataset, and the label names that form them
-ROBOT_CLASSES: tuple[str, ...] = ("other", "floor", "path")
-ROBOT_LABELS: dict[str, str] = {"floor": "floor", "tape": "path"}
+#: classes of a model trained on a robot dataset, and the label names that form them: the
+#: floor, the tape (the path to follow), walls, and every obstacle class of the dataset (its
+#: ``obstacle_classes`` and "other") as one ``obstacle`` class, the obstacle detector's
+#: appearance cue (docs/detection.md); the rest (background, the robot) is "other"
+ROBOT_CLASSES: tuple[str, ...] = ("other", "floor", "path", "wall", "obstacle")
+ROBOT_LABELS: dict[str, str] = {"floor": "floor", "tape": "path", "wall": "wall"}
 #: label value for pixels left out of the loss and the scores
 IGNORE = 255
 #: image file suffixes read from a folder
@@ -212,7 +215,10 @@ def _open_robot_dataset(root: Path, label_map: dict[int, str] | None, path_class
                 f"{root / 'dataset.json'}: `labels` must name the ids of {sorted(ROBOT_LABELS)}; got {labels!r}"
             )
         label_map = {int(labels[name]): cls for name, cls in ROBOT_LABELS.items()}
-        classes = ROBOT_CLASSES
+        for name in [*ds.meta.get("obstacle_classes", []), "other"]:
+            if name in labels:
+                label_map[int(labels[name])] = "obstacle"
+        classes = _classes(label_map)
     else:
         classes = _classes(label_map)
     splits = {

@@ -223,7 +223,7 @@ class ChangeDetector:
             now = np.linalg.norm(cur[inside].mean(axis=0) - around)
             before = np.linalg.norm(bg[inside].mean(axis=0) - around)
             if now < self.cfg.ghost_ratio * before:
-                cover = np.kron(blocks, np.ones((8, 8), bool))
+                cover = _pixels_of(blocks)
                 self.background[cover] = gray[cover]
                 changed[blocks] = False
                 mask[cover] = 0
@@ -237,7 +237,7 @@ class ChangeDetector:
         ripe = changed & (self._still >= self.cfg.absorb_frames)
         if ripe.any():
             assert self.background is not None and self.reference is not None
-            block = np.kron(ripe, np.ones((8, 8), bool))
+            block = _pixels_of(ripe)
             self.background[block] = gray[block]
             self._still[ripe] = 0
             rows = np.flatnonzero(ripe.any(axis=1))
@@ -341,9 +341,10 @@ class ObstacleDetector:
         below = appearance.copy()
         below[: self.first_row * 8] = False
         h, w = self.shape
-        share = below.reshape(h // 8, 8, w // 8, 8).mean(axis=(1, 3))
-        blocks = share >= self.cfg.appearance_fraction
-        pixels = below & np.kron(blocks, np.ones((8, 8), bool))
+        # each block's share of obstacle pixels (area averaging over 8x8 is the block mean)
+        share = cv2.resize(below.astype(np.float32), (w // 8, h // 8), interpolation=cv2.INTER_AREA)
+        blocks = share >= self.cfg.appearance_fraction - 1e-6
+        pixels = below & _pixels_of(blocks)
         return changed | blocks, np.where(pixels, np.uint8(255), mask)
 
     def _empty(self, t: float, mode: str) -> Obstacles:
@@ -368,12 +369,11 @@ class ObstacleDetector:
             bw, bh = stats[g, cv2.CC_STAT_WIDTH], stats[g, cv2.CC_STAT_HEIGHT]
             u0, v0, u1, v1 = bx * 8, by * 8, (bx + bw) * 8, (by + bh) * 8
             local = group[by : by + bh, bx : bx + bw]
-            pixels = np.kron(local, np.ones((8, 8), bool)) & (mask[v0:v1, u0:u1] > 0)
+            pixels = _pixels_of(local) & (mask[v0:v1, u0:u1] > 0)
             rows = np.flatnonzero(pixels.any(axis=1))
             # an obstacle stands up from the floor: a sliver (a misaligned tape edge) is not one
             if rows.size < self.cfg.min_height_px or np.count_nonzero(pixels) < self.cfg.min_pixels:
                 continue
-            out_mask[v0:v1, u0:u1][pixels] = 255
             bottom = int(rows[-1])
             cols = np.flatnonzero(pixels[bottom])
             contact_u = u0 + float(cols.mean()) + 0.5
@@ -382,8 +382,22 @@ class ObstacleDetector:
                 self.ground, contact_u, contact_v, u0 + float(cols[0]), u0 + float(cols[-1]) + 1.0,
                 sonar_x_m=self.sonar_x_m,
             )
+            if floor is not None and not self._tall_enough(floor, contact_v, bottom - int(rows[0]) + 1):
+                continue
+            out_mask[v0:v1, u0:u1][pixels] = 255
             items.append(Obstacle((u0, v0 + int(rows[0]), u1, v0 + bottom + 1), (contact_u, contact_v), int(stats[g, cv2.CC_STAT_AREA]), floor))
         return tuple(items), out_mask
+
+    def _tall_enough(self, floor: FloorObstacle, contact_v: float, span_rows: int) -> bool:
+        """The mask spans the rows an object ``min_height_m`` tall standing at ``floor`` would,
+        or every row from its contact point up to the first block row below the horizon."""
+        if self.cfg.min_height_m <= 0:
+            return True
+        top = self.ground.point_to_pixel(floor.x_m, floor.y_m, self.cfg.min_height_m)
+        if top is None:
+            return True
+        need = min(contact_v - top[1], contact_v - self.first_row * 8)
+        return span_rows >= need - 1.0
 
     def _nearest_ahead(self, items: tuple[Obstacle, ...]) -> tuple[float | None, float]:
         best: FloorObstacle | None = None
@@ -399,6 +413,12 @@ class ObstacleDetector:
         return (best.distance_m, best.sigma_m) if best is not None else (None, 0.0)
 
 
+
+
+def _pixels_of(blocks: np.ndarray) -> np.ndarray:
+    """A (BH, BW) block map as the (8 BH, 8 BW) pixel map of the same blocks."""
+    bh, bw = blocks.shape
+    return np.broadcast_to(blocks[:, None, :, None], (bh, 8, bw, 8)).reshape(bh * 8, bw * 8)
 
 
 def _block_signature(ops: Any, x: np.ndarray) -> np.ndarray:

@@ -8,6 +8,8 @@ look-ahead distance, and the pure-pursuit curvature to it is ``2 y / (x^2 + y^2)
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 
@@ -58,11 +60,15 @@ class ColourPathFollower:
         return out
 
     def estimate(self, frame: Frame) -> PathEstimate:
+        return self._estimate(frame, lambda: self.mask(frame))
+
+    def _estimate(self, frame: Frame, mask: Callable[[], np.ndarray]) -> PathEstimate:
+        """The look-ahead point from the tape mask ``mask()`` gives (not asked for a dark frame)."""
         if frame.size != self.size:
             raise ValueError(f"path follower expects {self.size[0]}x{self.size[1]} frames; got {frame.size}")
         if frame_is_dark(frame, self.black_luma):
             return PathEstimate(t=frame.t, found=False, frame_ok=False)
-        on = self.mask(frame) > 0
+        on = mask() > 0
         pixels = int(np.count_nonzero(on))
         if pixels < self.cfg.min_pixels:
             return PathEstimate(t=frame.t, found=False, pixels=pixels)

@@ -8,6 +8,10 @@ the same look-ahead and pure-pursuit geometry as the colour-threshold baseline
 ``max_range_m``, the mean of the path points near the look-ahead distance, curvature
 ``2 y / (x^2 + y^2)``. Only the mask differs, so the two are compared like for like.
 
+One :class:`Segmenter` runs the network once per frame; the follower and the obstacle
+detector share its :class:`Segmentation` (the detector takes the ``obstacle`` class as its
+appearance cue, docs/detection.md).
+
 Nothing here imports PyTorch: the network runs on onnxruntime through
 :class:`robot.inference.OnnxModel` (its card says the input size and normalisation).
 """
@@ -23,10 +27,12 @@ from robot.config import PathConfig
 from robot.geometry import GroundPlane
 from robot.inference import ModelError, OnnxModel
 from robot.perception.path import ColourPathFollower
-from robot.state import Frame
+from robot.state import Frame, PathEstimate
 
 #: the card's ``task`` for a segmentation model
 TASK = "segmentation"
+#: the class the obstacle detector takes as its appearance cue, when the model has it
+OBSTACLE_CLASS = "obstacle"
 
 
 @dataclass(frozen=True)
@@ -40,6 +46,8 @@ class SegmentSpec:
     classes: tuple[str, ...]
     #: index of the class the follower steers on (the card's ``preprocess.path_class``)
     path_index: int
+    #: index of the :data:`OBSTACLE_CLASS` class, ``None`` if the model has none
+    obstacle_index: int | None = None
 
     @classmethod
     def from_model(cls, model: OnnxModel) -> SegmentSpec:
@@ -82,6 +90,7 @@ class SegmentSpec:
             std=std,
             classes=tuple(card.classes),
             path_index=card.classes.index(path_class),
+            obstacle_index=card.classes.index(OBSTACLE_CLASS) if OBSTACLE_CLASS in card.classes else None,
         )
 
 
@@ -119,6 +128,48 @@ def path_mask_from_logits(logits: np.ndarray, index: int, size: tuple[int, int])
     return margin > 0
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class Segmentation:
+    """The network's answer for one frame: its logits (C, h, w) at the network's resolution.
+
+    ``t`` and ``seq`` are the frame's; :meth:`mask` brings one class back to the frame's
+    ``size`` (width, height)."""
+
+    t: float
+    seq: int
+    logits: np.ndarray
+    size: tuple[int, int]
+
+    def mask(self, index: int) -> np.ndarray:
+        """Where class ``index`` wins, at the frame's size, bool (H, W)."""
+        return path_mask_from_logits(self.logits, index, self.size)
+
+
+class Segmenter:
+    """Runs the segmentation network on a frame (thread-safe: onnxruntime sessions may be run
+    from several threads)."""
+
+    def __init__(self, model: OnnxModel) -> None:
+        self.model = model
+        self.spec = SegmentSpec.from_model(model)
+
+    def segment(self, frame: Frame) -> Segmentation:
+        spec = self.spec
+        rgb = cv2.cvtColor(np.asarray(frame.bgr), cv2.COLOR_BGR2RGB)
+        (logits,) = self.model.run(prepare(rgb, spec.size, spec.mean, spec.std))
+        return Segmentation(frame.t, frame.seq, logits[0], frame.size)
+
+    def require_obstacle_class(self, what: str) -> int:
+        """The obstacle class's index; a :class:`ModelError` naming the file, the classes found
+        and ``what`` needs it when the model has none."""
+        if self.spec.obstacle_index is None:
+            raise ModelError(
+                f"{self.model.path}: {what} needs a segmentation model with an {OBSTACLE_CLASS!r} class; "
+                f"its classes are {list(self.spec.classes)}"
+            )
+        return self.spec.obstacle_index
+
+
 class SegmentPathFollower(ColourPathFollower):
     """The U-Net's path pixels through the baseline's floor geometry; a :class:`PathEstimate`
     per frame. Thread-safe: onnxruntime sessions may be run from several threads."""
@@ -128,19 +179,28 @@ class SegmentPathFollower(ColourPathFollower):
     ) -> None:
         super().__init__(cfg, ground, lookahead_m=lookahead_m, black_luma=black_luma)
         self.model = model
-        self.spec = SegmentSpec.from_model(model)
+        self.segmenter = Segmenter(model)
+        self.spec = self.segmenter.spec
 
-    def path_mask(self, frame: Frame) -> np.ndarray:
-        """The network's path class over the whole frame, bool (H, W)."""
-        spec = self.spec
-        rgb = cv2.cvtColor(np.asarray(frame.bgr), cv2.COLOR_BGR2RGB)
-        (logits,) = self.model.run(prepare(rgb, spec.size, spec.mean, spec.std))
-        return path_mask_from_logits(logits[0], spec.path_index, self.size)
+    def path_mask(self, frame: Frame, segmentation: Segmentation | None = None) -> np.ndarray:
+        """The network's path class over the whole frame, bool (H, W); ``segmentation`` is
+        this frame's if it was already computed."""
+        if segmentation is None:
+            segmentation = self.segmenter.segment(frame)
+        elif segmentation.seq != frame.seq or segmentation.t != frame.t:
+            raise ValueError(
+                f"segmentation of frame {segmentation.seq} (t={segmentation.t}) given for frame {frame.seq} (t={frame.t})"
+            )
+        return segmentation.mask(self.spec.path_index)
 
-    def mask(self, frame: Frame) -> np.ndarray:
+    def mask(self, frame: Frame, segmentation: Segmentation | None = None) -> np.ndarray:
         """Path mask of the region of interest (rows from ``roi_top`` down), uint8 0/255, as
         the baseline's :meth:`ColourPathFollower.mask` (so its :meth:`estimate` applies)."""
         if frame.size != self.size:
             raise ValueError(f"path follower expects {self.size[0]}x{self.size[1]} frames; got {frame.size}")
-        roi = self.path_mask(frame)[self.top :] & self.usable
+        roi = self.path_mask(frame, segmentation)[self.top :] & self.usable
         return roi.astype(np.uint8) * np.uint8(255)
+
+    def estimate_segmented(self, frame: Frame, segmentation: Segmentation) -> PathEstimate:
+        """:meth:`estimate` from this frame's segmentation, already computed."""
+        return self._estimate(frame, lambda: self.mask(frame, segmentation))
