@@ -69,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     where = ev.add_mutually_exclusive_group()
     where.add_argument("--dataset", type=Path, help="a folder in CDnet layout (input/, groundtruth/, ROI.bmp, temporalROI.txt)")
     where.add_argument("--world", help="simulated drives on this world (bundled name or TOML path)")
+    where.add_argument("--video", type=Path, help="a video without ground truth: the fraction of frames with detections")
     ev.add_argument("--method", action="append", default=None, help="only these methods (repeatable)")
     ev.add_argument("--duration", type=_positive_float("--duration"), default=40.0, help="sim seconds per drive (--world)")
     ev.add_argument("--seed", type=int, default=0, help="seed of the simulated drive (--world)")
@@ -166,8 +167,21 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         result = module.evaluate(args)
         print(json.dumps(result, indent=2) if args.json else module.format_result(result))
         return 0
-    if args.dataset is None and args.world is None:
-        raise UsageError("`robot eval detection` needs --dataset DIR or --world NAME")
+    if args.dataset is None and args.world is None and args.video is None:
+        raise UsageError("`robot eval detection` needs --dataset DIR, --world NAME or --video FILE")
+    if args.video is not None:
+        from robot.eval.cdnet import METHODS, evaluate_video
+
+        result = evaluate_video(args.video, methods=tuple(args.method) if args.method else METHODS)
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            print(f"{result['video']}: {result['frames']} frames ({result['size'][0]}x{result['size'][1]}), "
+                  f"scored {result['scored_frames']}")
+            print(f"  {'method':<16} {'frames with detections':>22} {'ms/frame':>9}")
+            for name, row in result["methods"].items():
+                print(f"  {name:<16} {row['detection_fraction']:>22.4f} {row['ms_per_frame']:>9.3f}")
+        return 0
     if args.dataset is not None:
         from robot.eval.cdnet import METHODS, evaluate_cdnet
 

@@ -140,6 +140,9 @@ class DetectConfig:
     #: ... and at least the rows an object this tall standing at its contact point would span
     #: (a dark seam or a shadow on the floor has no height; near the robot a few rows are not one)
     min_height_m: float = field(default=0.03, metadata=_num(0.0, 1.0, unit="m"))
+    #: ... and its widest row spans at least this much at its contact distance (a sliver along
+    #: the image's edge is no obstacle)
+    min_width_m: float = field(default=0.02, metadata=_num(0.0, 1.0, unit="m"))
     #: obstacles farther than this (from the sonar's face) are not reported ahead
     max_range_m: float = field(default=3.0, metadata=_num(0.2, 20.0, unit="m"))
     #: margin added to the robot's half width for the corridor it sweeps
@@ -155,6 +158,11 @@ class DetectConfig:
     appearance: str = field(default="segment", metadata=_choice("segment", "off"))
     #: a block joins the changed blocks when this share of its pixels is of the obstacle class
     appearance_fraction: float = field(default=0.5, metadata=_num(0.05, 1.0))
+    #: on a moving robot, an obstacle only the appearance cue found counts as ahead (for safety)
+    #: only if change detection found part of it in this frame or the one before: a mark on the
+    #: floor aligns, what stands up shows parallax near the robot (a robot standing still trusts
+    #: the cue alone)
+    corroborate_moving: bool = True
 
 
 @dataclass(frozen=True)

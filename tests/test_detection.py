@@ -213,7 +213,14 @@ def test_a_moving_robot_sees_a_uniform_obstacle_whole_with_the_appearance_cue():
     assert not (both.change_mask & ~both.mask).any()  # the change part is part of the output
     assert len(both.items) == 1 and both.items[0].floor is not None
     assert both.items[0].floor.distance_m == pytest.approx(0.7 - 0.09, abs=0.03)
-    assert both.ahead_m == pytest.approx(0.7 - 0.09, abs=0.03)
+    # moving, what only the cue found is not ahead for safety: no parallax backs it (a painted
+    # box on the floor would look the same) ...
+    assert not both.items[0].by_change and both.ahead_m is None
+    # ... unless the cue is trusted alone
+    trusting = ObstacleDetector(DetectConfig(corroborate_moving=False), GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    for k in range(4):
+        alone = trusting.process(k / 30, noisy(scene, rng), motion, cue)
+    assert alone.ahead_m == pytest.approx(0.7 - 0.09, abs=0.03)
 
 
 def test_the_appearance_cue_counts_below_the_horizon_only_persists_and_sees_while_warming():
@@ -231,7 +238,7 @@ def test_the_appearance_cue_counts_below_the_horizon_only_persists_and_sees_whil
     assert first.mode == "warming" and first.changed.any() and not first.items  # one frame is not enough
     second = detector.process(2 / 30, noisy(floor, rng), None, cue)
     assert second.mode == "warming" and len(second.items) == 1  # the background is not ready, the cue sees
-    assert second.ahead_m == pytest.approx(0.5 - 0.09, abs=0.03)
+    assert second.ahead_m == pytest.approx(0.5 - 0.09, abs=0.03)  # standing still, the cue alone counts
     assert not second.change_mask.any()
     sparse = np.zeros((240, 320), bool)
     sparse[rows, cols] = rng.uniform(size=cue[rows, cols].shape) < 0.3  # under half of each block
@@ -373,3 +380,45 @@ def test_a_flat_patch_near_the_robot_is_no_obstacle_however_it_is_seen():
             out = detector.process(k / 30, noisy(floor, rng), PlanarMotion(0.005, 0.0, 0.0), patch)
         found[min_height_m] = len(out.items)
     assert found == {0.03: 0, 0.0: 1}
+
+
+def test_a_moving_robot_counts_a_cue_obstacle_ahead_once_change_detection_sees_part_of_it():
+    """Something that moves in the image (a person crossing, parallax near the robot) changes
+    against the aligned reference: its cue group is corroborated and counts ahead."""
+    rng = np.random.default_rng(12)
+    floor = textured_floor(13)
+    detector = ObstacleDetector(DetectConfig(), GROUND, sonar_x_m=0.09, half_width_m=0.09)
+    motion = PlanarMotion(0.005, 0.0, 0.0)
+    for k in range(5):
+        rows, cols = box_on_floor(0.6, 0.1, 40)
+        shift = 6 * k  # crossing from left to right
+        cols = slice(cols.start + shift, cols.stop + shift)
+        scene = floor.copy()
+        scene[rows, cols] = 220.0
+        cue = np.zeros((240, 320), bool)
+        cue[rows, cols] = True
+        out = detector.process(k / 30, noisy(scene, rng), motion, cue)
+    assert out.mode == "moving" and out.items and all(item.by_change for item in out.items)
+    assert out.ahead_m == pytest.approx(0.6 - 0.09, abs=0.03)
+
+
+def test_eval_detection_on_a_video_counts_the_frames_with_detections(tmp_path, capsys):
+    source = make_cdnet(tmp_path / "cd", frames=70)  # a square enters at frame 41
+    video = tmp_path / "square.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (320, 240))
+    for k in range(1, 71):
+        writer.write(cv2.imread(str(source / "input" / f"in{k:06d}.png")))
+    writer.release()
+    assert main(["eval", "detection", "--video", str(video), "--method", "dctdwt", "--method", "dctdwt-literal", "--json"]) == 0
+    import json
+
+    result = json.loads(capsys.readouterr().out)
+    assert result["frames"] == 70 and result["scored_frames"] == 40 and result["size"] == [320, 240]
+    for name in ("dctdwt", "dctdwt-literal"):
+        row = result["methods"][name]
+        # frames 31-40 show the static scene, 41-70 the square: about three quarters
+        assert 0.6 <= row["detection_fraction"] <= 0.8, (name, row)
+        assert row["ms_per_frame"] > 0
+    (tmp_path / "broken.avi").write_text("not a video")
+    assert main(["eval", "detection", "--video", str(tmp_path / "broken.avi")]) == 2
+    assert "broken.avi: not a video OpenCV can read" in capsys.readouterr().err

@@ -204,3 +204,55 @@ def evaluate_cdnet(root: str | Path, *, methods: tuple[str, ...] = METHODS, cfg:
             for name in runners
         },
     }
+
+
+def evaluate_video(path: str | Path, *, methods: tuple[str, ...] = METHODS, cfg: DetectConfig | None = None) -> dict:
+    """Any video OpenCV reads, without ground truth (a static camera): per method the fraction
+    of frames with a detection (a mask of at least ``min_pixels`` pixels, once the method's
+    background is built) and its ms per frame."""
+    cfg = cfg or DetectConfig()
+    path = Path(path)
+    capture = cv2.VideoCapture(str(path))
+    ok, image = capture.read()
+    if not ok:
+        raise DatasetError(f"{path}: not a video OpenCV can read")
+    shape = image.shape[:2]
+    if any(name.startswith("dctdwt") for name in methods):
+        import kernels
+
+        kernels.warm_up()
+    runners: dict[str, Method] = {}
+    for name in methods:
+        if name in ("dctdwt", "dctdwt-literal"):
+            runners[name] = dctdwt_method("robust" if name == "dctdwt" else "literal", shape, cfg)
+        elif name in ("mog2", "knn"):
+            runners[name] = opencv_method(name)
+        else:
+            raise UsageError(f"`--method` must be one of {', '.join(METHODS)}; got {name!r}")
+    hits = {name: 0 for name in runners}
+    elapsed = {name: 0.0 for name in runners}
+    frames = 0
+    while ok:
+        frames += 1
+        for name, run in runners.items():
+            t0 = time.perf_counter()
+            mask = run(image)
+            elapsed[name] += time.perf_counter() - t0
+            # the first background_frames frames build every method's background
+            if frames > cfg.background_frames and np.count_nonzero(mask > 127) >= cfg.min_pixels:
+                hits[name] += 1
+        ok, image = capture.read()
+    scored = max(frames - cfg.background_frames, 0)
+    return {
+        "video": str(path),
+        "frames": frames,
+        "scored_frames": scored,
+        "size": [shape[1], shape[0]],
+        "methods": {
+            name: {
+                "detection_fraction": round(hits[name] / scored, 4) if scored else 0.0,
+                "ms_per_frame": round(elapsed[name] / frames * 1e3, 3),
+            }
+            for name in runners
+        },
+    }

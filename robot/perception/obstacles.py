@@ -55,13 +55,16 @@ class Obstacle:
 
     ``bbox`` is (u0, v0, u1, v1) in pixels (exclusive ends); ``contact`` the ground contact
     point (u, v); ``floor`` its position on the floor, or ``None`` when the contact point is
-    not below the horizon; ``blocks`` how many changed blocks make it.
+    not below the horizon; ``blocks`` how many changed blocks make it; ``by_change`` whether
+    change detection found part of it (this frame or the one before), not the appearance cue
+    alone.
     """
 
     bbox: tuple[int, int, int, int]
     contact: tuple[float, float]
     blocks: int
     floor: FloorObstacle | None
+    by_change: bool = True
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -273,6 +276,8 @@ class ObstacleDetector:
         #: first block row wholly below the horizon
         self.first_row = max(0, int(math.ceil((ground.horizon_v() + 1) / 8)))
         self._previous_changed: np.ndarray | None = None
+        #: the change detection's own blocks in the previous frame (with the appearance cue)
+        self._previous_by_change: np.ndarray | None = None
         self._ahead_frames = 0
         #: the last obstacle ahead, held while a new background warms up
         self._held: tuple[float, float, float, int] | None = None
@@ -280,6 +285,7 @@ class ObstacleDetector:
     def reset(self) -> None:
         self.change.reset()
         self._previous_changed = None
+        self._previous_by_change = None
         self._ahead_frames = 0
 
     def process(
@@ -317,11 +323,14 @@ class ObstacleDetector:
             result = (np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8))
         changed, change_pixels = result
         mask = change_pixels
+        by_change = None
         if appearance is not None:
+            by_change = changed if self._previous_by_change is None else changed | self._previous_by_change
+            self._previous_by_change = changed
             changed, mask = self._with_appearance(changed, change_pixels, appearance)
-        items, obstacle_mask = self._obstacles(changed, mask)
+        items, obstacle_mask = self._obstacles(changed, mask, by_change)
         self._previous_changed = changed
-        ahead, sigma = self._nearest_ahead(items)
+        ahead, sigma = self._nearest_ahead(items, corroborated=mode == "moving" and self.cfg.corroborate_moving)
         if ahead is None and mode == "warming" and warm:
             assert held is not None
             return Obstacles(t, mode, items, changed, obstacle_mask, held[1], held[2], held[3],
@@ -350,9 +359,13 @@ class ObstacleDetector:
     def _empty(self, t: float, mode: str) -> Obstacles:
         return Obstacles(t, mode, (), np.zeros(self.grid, bool), np.zeros(self.shape, np.uint8))
 
-    def _obstacles(self, changed: np.ndarray, mask: np.ndarray) -> tuple[tuple[Obstacle, ...], np.ndarray]:
-        """Connected groups of changed blocks that persist, with their masks and floor points."""
+    def _obstacles(
+        self, changed: np.ndarray, mask: np.ndarray, by_change: np.ndarray | None = None
+    ) -> tuple[tuple[Obstacle, ...], np.ndarray]:
+        """Connected groups of changed blocks that persist, with their masks and floor points;
+        ``by_change`` the blocks change detection found (``None``: all of them)."""
         previous = self._previous_changed
+        near_change = None if by_change is None else cv2.dilate(by_change.astype(np.uint8), _OPEN) > 0
         persistent = np.zeros_like(changed)
         if previous is not None:
             persistent = changed & (cv2.dilate(previous.astype(np.uint8), _OPEN) > 0)
@@ -384,8 +397,13 @@ class ObstacleDetector:
             )
             if floor is not None and not self._tall_enough(floor, contact_v, bottom - int(rows[0]) + 1):
                 continue
+            if floor is not None and not self._wide_enough(floor, int(pixels.sum(axis=1).max())):
+                continue
             out_mask[v0:v1, u0:u1][pixels] = 255
-            items.append(Obstacle((u0, v0 + int(rows[0]), u1, v0 + bottom + 1), (contact_u, contact_v), int(stats[g, cv2.CC_STAT_AREA]), floor))
+            items.append(Obstacle(
+                (u0, v0 + int(rows[0]), u1, v0 + bottom + 1), (contact_u, contact_v), int(stats[g, cv2.CC_STAT_AREA]),
+                floor, by_change=near_change is None or bool((group & near_change).any()),
+            ))
         return tuple(items), out_mask
 
     def _tall_enough(self, floor: FloorObstacle, contact_v: float, span_rows: int) -> bool:
@@ -399,9 +417,20 @@ class ObstacleDetector:
         need = min(contact_v - top[1], contact_v - self.first_row * 8)
         return span_rows >= need - 1.0
 
-    def _nearest_ahead(self, items: tuple[Obstacle, ...]) -> tuple[float | None, float]:
+    def _wide_enough(self, floor: FloorObstacle, widest_px: int) -> bool:
+        """The mask's widest row spans ``min_width_m`` at the contact point's distance."""
+        forward = floor.x_m - self.ground.x_offset_m
+        if self.cfg.min_width_m <= 0 or forward <= 0:
+            return True
+        return widest_px * forward / self.ground.camera.fx >= self.cfg.min_width_m
+
+    def _nearest_ahead(self, items: tuple[Obstacle, ...], *, corroborated: bool = False) -> tuple[float | None, float]:
+        """The nearest obstacle in the corridor; with ``corroborated``, of those change
+        detection found part of."""
         best: FloorObstacle | None = None
         for item in items:
+            if corroborated and not item.by_change:
+                continue
             f = item.floor
             if f is None or f.distance_m > self.cfg.max_range_m:
                 continue
