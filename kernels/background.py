@@ -32,26 +32,30 @@ _F32 = np.float32
 
 
 def background_init(frames: np.ndarray) -> np.ndarray:
-    """Eq 1: the mean of an (N, H, W) float32 stack of frames, (H, W) float32.
+    """Eq 1: the mean of an (N, H, W) uint8 stack of camera frames, (H, W) float32.
 
-    Accumulates in float64, so the mean of N frames is exact to float32 rounding for any N.
+    The frames are the camera's 8-bit luma (4x less memory than float copies; the warm-up
+    keeps them as they come). The sum is integer, so the mean is exact to float32 rounding
+    for any N: 16-bit sums up to N = 257 (257 x 255 = 65535), 32-bit beyond.
     """
-    check_frames("frames", frames, finite=False)
+    check_frames("frames", frames)
     out = np.empty(frames.shape[1:], _F32)
-    _mean_frames(writable(frames), out, _STREAM_BYTES)
-    # a float64 sum of float32 values cannot overflow: the mean is finite iff every input is
-    if not _all_finite(out.reshape(-1)):
-        check_finite("frames", frames)
+    acc = np.empty(frames.shape[2], np.uint16 if frames.shape[0] <= _U16_FRAMES else np.uint32)
+    _mean_frames(writable(frames), out, acc)
     return out
 
 
-def check_frames(name: str, frames: object, *, finite: bool = True) -> None:
-    """Check an (N, H, W) stack of float32 frames (N >= 1, H and W multiples of 8)."""
-    allowed = "a C-contiguous (N, H, W) float32 array with N >= 1 and H, W positive multiples of 8"
+#: 16-bit sums hold this many 8-bit frames
+_U16_FRAMES = 65535 // 255
+
+
+def check_frames(name: str, frames: object) -> None:
+    """Check an (N, H, W) stack of uint8 frames (N >= 1, H and W multiples of 8)."""
+    allowed = "a C-contiguous (N, H, W) uint8 array (8-bit frames) with N >= 1 and H, W positive multiples of 8"
     if (
         not isinstance(frames, np.ndarray)
         or frames.ndim != 3
-        or frames.dtype != _F32
+        or frames.dtype != np.uint8
         or frames.shape[0] < 1
         or frames.shape[1] < BLOCK
         or frames.shape[2] < BLOCK
@@ -61,8 +65,6 @@ def check_frames(name: str, frames: object, *, finite: bool = True) -> None:
         raise KernelInputError(name, allowed, describe(frames))
     if not frames.flags.c_contiguous:
         raise KernelInputError(name, allowed, f"a non-contiguous {describe(frames)} view")
-    if finite:
-        check_finite(name, frames)
 
 
 def background_update(
@@ -138,39 +140,20 @@ def refine_mask(
     return out
 
 
-#: above this many bytes of frames, :func:`_mean_frames` streams frame after frame
-_STREAM_BYTES = 16 * 2**20
-
-
 @numba.njit(cache=True, nogil=True)
-def _mean_frames(frames, out, stream_bytes):
-    """Eq 1 in float64. The work is reading the frames: while the stack (up to
-    ``stream_bytes``) fits in the last-level cache, row by row (the accumulator stays in L1);
-    beyond, one frame after the other (sequential reads from memory, the accumulator in
-    cache)."""
+def _mean_frames(frames, out, acc):
+    """Eq 1 row by row: the row's integer sum over the frames (in ``acc``, one row of uint16
+    or uint32) stays in L1 while the frames' rows stream past; one division per pixel."""
     n, h, w = frames.shape
-    if n * h * w * 4 <= stream_bytes:
-        acc = np.empty(w, np.float64)
-        for r in range(h):
-            for c in range(w):
-                acc[c] = 0.0
-            for i in range(n):
-                row = frames[i, r]
-                for c in range(w):
-                    acc[c] += row[c]
-            o = out[r]
-            for c in range(w):
-                o[c] = acc[c] / n
-    else:
-        flat = frames.reshape(n, h * w)
-        total = np.zeros(h * w, np.float64)
+    for r in range(h):
+        acc[:] = 0
         for i in range(n):
-            src = flat[i]
-            for c in range(h * w):
-                total[c] += src[c]
-        o = out.reshape(h * w)
-        for c in range(h * w):
-            o[c] = total[c] / n
+            row = frames[i, r]
+            for c in range(w):
+                acc[c] += row[c]
+        o = out[r]
+        for c in range(w):
+            o[c] = acc[c] / n
 
 
 @numba.njit(cache=True, nogil=True)

@@ -222,7 +222,7 @@ def detect_changed_blocks(
 
 
 def background_init(frames: np.ndarray) -> np.ndarray:
-    """Eq 1: B = sum of the N frames / N, accumulated in float64."""
+    """Eq 1: B = sum of the N 8-bit frames / N, accumulated in float64."""
     check_frames("frames", frames)
     return frames.mean(axis=0, dtype=np.float64).astype(np.float32)
 

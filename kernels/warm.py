@@ -38,7 +38,10 @@ def warm_up() -> float:
         for parallel in (False, True):
             detect.detect_changed_blocks(x, state, sigma_n=1.0, parallel=parallel)
     detect.noise_sigma(x)
-    bg = background.background_init(np.stack([x, x]))
+    frames = np.zeros((2, *x.shape), np.uint8)
+    background.background_init(frames)
+    background._mean_frames(frames, np.empty(x.shape, np.float32), np.empty(x.shape[1], np.uint32))  # N > 257
+    bg = x.copy()
     for mask in (
         np.zeros(x.shape, np.uint8),
         np.zeros(x.shape, bool),

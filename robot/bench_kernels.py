@@ -161,7 +161,8 @@ def _cases(width: int, height: int, seed: int) -> dict[str, _Case]:
     """Per kernel: (fast call, reference call doing the same work, parallel call or None)."""
     rng = np.random.default_rng(seed)
     background = scene(width, height, seed)
-    frames = np.stack([_with_noise(background, 2.0, rng) for _ in range(30)])
+    # the warm-up's frames as the camera gives them: 8-bit
+    frames = np.stack([np.clip(np.rint(_with_noise(background, 2.0, rng)), 0, 255).astype(np.uint8) for _ in range(30)])
     bg = kernels.background_init(frames)
     cur = _with_noise(background, 2.0, rng)
     cur[height // 3 : height // 3 + 48, width // 3 : width // 3 + 64] = 235.0  # an obstacle
@@ -245,7 +246,7 @@ def _cases(width: int, height: int, seed: int) -> dict[str, _Case]:
             None,
         ),
         "detect_changed_blocks+refine_mask": (stage, stage_ref, None),
-        "background_init (30 frames)": (
+        "background_init (30 8-bit frames)": (
             lambda: kernels.background_init(frames),
             lambda: reference.background_init(frames),
             None,
@@ -314,7 +315,7 @@ def compare_modes(
     """
     rng = np.random.default_rng(seed)
     base = scene(width, height, seed)
-    bg = kernels.background_init(np.stack([_with_noise(base, 2.0, rng) for _ in range(30)]))
+    bg = kernels.background_init(np.stack([np.clip(np.rint(_with_noise(base, 2.0, rng)), 0, 255).astype(np.uint8) for _ in range(30)]))
     grid = (height // 8, width // 8)
     obstacle = np.zeros(grid, bool)
     rows = slice(grid[0] // 3, grid[0] // 3 + 6)

@@ -355,18 +355,16 @@ def test_a_bright_square_changes_exactly_its_blocks_and_refine_outlines_it():
 
 
 def test_background_init_is_the_mean_of_the_frames():
-    frames = np.stack([noisy(texture(seed=19), 3.0, s) for s in range(7)])
+    frames = np.stack([np.clip(np.rint(noisy(texture(seed=19), 3.0, s)), 0, 255).astype(np.uint8) for s in range(7)])
     bg = K.background_init(frames)
     assert bg.shape == SHAPE and bg.dtype == np.float32
-    np.testing.assert_allclose(bg, R.background_init(frames), rtol=1e-6, atol=1e-4)
-    np.testing.assert_array_equal(
-        K.background_init(np.full((5, *SHAPE), 3.25, np.float32)), np.full(SHAPE, 3.25)
-    )
-    from kernels import background
-
-    streamed = np.empty(SHAPE, np.float32)
-    background._mean_frames(frames, streamed, 0)  # the path for stacks larger than the cache
-    np.testing.assert_array_equal(streamed, bg)
+    np.testing.assert_array_equal(bg, R.background_init(frames))  # integer sums: exact
+    np.testing.assert_array_equal(K.background_init(np.full((5, *SHAPE), 3, np.uint8)), np.full(SHAPE, 3.0))
+    # beyond 257 frames 16-bit sums would overflow: 32-bit ones take over
+    many = np.full((300, *SHAPE), 255, np.uint8)
+    many[::2] = 254
+    np.testing.assert_array_equal(K.background_init(many), np.full(SHAPE, 254.5, np.float32))
+    np.testing.assert_array_equal(K.background_init(many), R.background_init(many))
 
 
 @pytest.mark.parametrize("per_block", [False, True])
@@ -431,7 +429,7 @@ def test_read_only_inputs_give_the_same_results_without_compiling_again():
         "ReferenceState": lambda a: K.ReferenceState(a).t1,
         "detect_changed_blocks": lambda a: K.detect_changed_blocks(a, state, sigma_n=1.0)[0],
         "refine_mask": lambda a: K.refine_mask(a, a, changed, threshold=1.0),
-        "background_init": lambda a: K.background_init(np.stack([a, a])),
+        "background_init": lambda a: K.background_init(_frozen_like(np.stack([a, a]).astype(np.uint8), a)),
     }
     expected = {name: call(x) for name, call in calls.items()}
     dispatchers = [
@@ -448,6 +446,11 @@ def test_read_only_inputs_give_the_same_results_without_compiling_again():
         np.testing.assert_array_equal(call(frozen), expected[name], err_msg=name)
     if not NO_JIT:
         assert [len(d.signatures) for d in dispatchers] == before
+
+
+def _frozen_like(frames: np.ndarray, like: np.ndarray) -> np.ndarray:
+    frames.flags.writeable = like.flags.writeable
+    return frames
 
 
 # --- input checks ------------------------------------------------------------------------
@@ -610,9 +613,9 @@ def test_bad_arguments_are_refused_with_what_is_allowed():
             lambda: K.refine_mask(x, x, grid_map.astype(np.uint8), threshold=1.0),
             f"`changed` must be a {GRID} bool array",
         ),
-        (lambda: K.background_init(x), "`frames` must be a C-contiguous (N, H, W) float32 array"),
-        (lambda: K.background_init(np.zeros((0, *SHAPE), np.float32)), "`frames` must be"),
-        (lambda: K.background_init(np.stack([x, x]).astype(np.float64)), "float64"),
+        (lambda: K.background_init(x), "`frames` must be a C-contiguous (N, H, W) uint8 array (8-bit frames)"),
+        (lambda: K.background_init(np.zeros((0, *SHAPE), np.uint8)), "`frames` must be"),
+        (lambda: K.background_init(np.stack([x, x])), f"got (2, {SHAPE[0]}, {SHAPE[1]}) float32"),
     ]
     for call, expected in cases:
         with pytest.raises(ValueError) as info:
@@ -647,10 +650,9 @@ def test_bad_arguments_are_refused_with_what_is_allowed():
     readonly.flags.writeable = False
     with pytest.raises(K.KernelInputError, match="`bg` must be a writable array"):
         K.background_update(readonly, x, grid_map, 0.1)
-    nan_frames = np.stack([x, x])
-    nan_frames[1, 2, 3] = np.nan
-    with pytest.raises(K.KernelInputError, match="the first at frame 1, row 2, column 3"):
-        K.background_init(nan_frames)
+    odd = np.zeros((2, SHAPE[0], SHAPE[1] + 1), np.uint8)
+    with pytest.raises(K.KernelInputError, match=rf"got \(2, {SHAPE[0]}, {SHAPE[1] + 1}\) uint8"):
+        K.background_init(odd)
 
 
 # --- robot bench ----------------------------------------------------------------------------

@@ -150,17 +150,26 @@ class ChangeDetector:
         )
         changed[:first_row] = False
         mask = self.ops.refine_mask(gray, against, changed, threshold=cfg.pixel_threshold, grow=1)
-        # a 5x5 majority (binary median) filter: fills pinholes and drops specks in one pass
-        mask = cv2.threshold(cv2.blur(mask, (5, 5), borderType=cv2.BORDER_REPLICATE), 127, 255, cv2.THRESH_BINARY)[1]
+        rows, cols = np.flatnonzero(changed.any(axis=1)), np.flatnonzero(changed.any(axis=0))
+        if rows.size:
+            # a 5x5 majority (binary median) filter: fills pinholes and drops specks in one pass;
+            # the mask is zero beyond the changed blocks grown by one, so only their box is filtered
+            h, w = mask.shape
+            v0, v1 = max(0, (int(rows[0]) - 2) * 8), min(h, (int(rows[-1]) + 3) * 8)
+            u0, u1 = max(0, (int(cols[0]) - 2) * 8), min(w, (int(cols[-1]) + 3) * 8)
+            box = mask[v0:v1, u0:u1]
+            blurred = cv2.blur(box, (5, 5), borderType=cv2.BORDER_REPLICATE)
+            mask[v0:v1, u0:u1] = cv2.threshold(blurred, 127, 255, cv2.THRESH_BINARY)[1]
         return changed, mask
 
     def static(self, gray: np.ndarray, *, first_row: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
         """Against the background model: the mean (literal) or median (robust) of the first N
         frames (eq 1), then updated with rate ``alpha`` where the mask is clear and
-        ``alpha_masked`` where it is not."""
+        ``alpha_masked`` where it is not. The warm-up keeps the frames as 8-bit grey levels
+        (what the camera gives: the float copies of camera frames are whole numbers)."""
         self.previous = gray
         if self.background is None:
-            self._warmup.append(gray)
+            self._warmup.append(np.clip(np.rint(gray), 0, 255).astype(np.uint8))
             if len(self._warmup) < self.cfg.background_frames:
                 return None
             stack = np.stack(self._warmup)
