@@ -94,8 +94,17 @@ def background_update(
         kernel(bg, frame, mask, _F32(alpha), _F32(alpha_masked), True)
 
 
+_MASK_DTYPES = (np.dtype(np.bool_), np.dtype(np.uint8))
+
+
 def _check_mask(name: str, mask: object, shape: tuple[int, int], grid: tuple[int, int]) -> bool:
     """True for a per-block mask, False for a per-pixel one."""
+    # the common case first, cheaply (this runs on every frame)
+    if isinstance(mask, np.ndarray) and mask.flags.c_contiguous and mask.dtype in _MASK_DTYPES:
+        if mask.shape == shape:
+            return False
+        if mask.shape == grid:
+            return True
     allowed = f"a C-contiguous bool or uint8 array of {tuple(shape)} (per pixel) or {tuple(grid)} (per block)"
     if (
         not isinstance(mask, np.ndarray)
