@@ -70,7 +70,7 @@ def run_checks(
     if cfg is None:
         return rows + [Row(name, SKIP, "config invalid") for name in ROWS[1:]]
     rows.append(check_watchdog(cfg))
-    rows.append(check_models(model_paths(cfg)))
+    rows.append(check_models(model_paths(cfg), appearance=cfg.detect.appearance == "segment"))
     rows.append(check_numba_cache())
     rows.append(check_camera(cfg, camera_info=camera_info))
     rows.append(check_gpio(cfg, pin_factory=pin_factory))
@@ -149,7 +149,7 @@ def model_paths(cfg: Config) -> list[Path]:
     # the models the firmware loads by name ([models] dir, docs/models.md)
     from robot.inference import model_path
 
-    if cfg.models.path_follower == "segment":
+    if cfg.models.path_follower == "segment" or cfg.detect.appearance == "segment":
         found.append(model_path(cfg, "segment"))
     if cfg.models.place == "on":
         found.append(model_path(cfg, "place"))
@@ -168,10 +168,11 @@ def _card_shapes(card: Any, key: str) -> dict[str, list[Any]] | None:
     return shapes
 
 
-def check_models(paths: Sequence[Path]) -> Row:
+def check_models(paths: Sequence[Path], *, appearance: bool = False) -> Row:
     """Each model loads in onnxruntime and its inputs and outputs have the names and shapes its
     model card (``<name>.json`` beside it: ``{"inputs": [{"name", "shape"}], "outputs": ...}``)
-    declares."""
+    declares; with ``appearance`` (``[detect] appearance = "segment"``) the segmentation model's
+    classes include the obstacle class the detector takes as its cue."""
     if not paths:
         return Row("models", OK, "no models configured")
     import json
@@ -205,6 +206,13 @@ def check_models(paths: Sequence[Path]) -> Row:
                 problems.append(f"{card_path}: `{key}` must be a list of {{\"name\", \"shape\"}}")
             elif declared != actual:
                 problems.append(f"{path}: {key} are {actual}, the card says {declared}")
+        classes = card.get("classes") if isinstance(card, dict) else None
+        if appearance and path.stem == "segment" and (not isinstance(classes, list) or "obstacle" not in classes):
+            problems.append(
+                f"{path}: `[detect] appearance = \"segment\"` needs a segmentation model with an 'obstacle' class; "
+                f"its classes are {classes}"
+            )
+            continue
         loaded.append(path.name)
     if problems:
         return Row("models", FAIL, "; ".join(problems))

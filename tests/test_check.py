@@ -375,9 +375,23 @@ def test_the_firmware_s_models_are_checked_and_the_colour_follower_needs_none() 
     from robot.inference import MODELS_DIR
 
     assert check.model_paths(load_config(None)) == [MODELS_DIR / "segment.onnx"]
-    assert check.model_paths(load_config(None, overrides={"models.path_follower": "colour"})) == []
-    row = check.check_models(check.model_paths(load_config(None)))
+    # the colour follower still leaves the U-Net to the detector's appearance cue
+    colour = {"models.path_follower": "colour"}
+    assert check.model_paths(load_config(None, overrides=colour)) == [MODELS_DIR / "segment.onnx"]
+    assert check.model_paths(load_config(None, overrides={**colour, "detect.appearance": "off"})) == []
+    row = check.check_models(check.model_paths(load_config(None)), appearance=True)
     assert row == check.Row("models", check.OK, "1 loaded with the shapes their cards declare: segment.onnx")
+
+
+def test_the_appearance_cue_needs_a_segment_model_with_an_obstacle_class(tmp_path: Path) -> None:
+    model = write_model(tmp_path, [1, 3, "n"], [1, 3, "n"])
+    segment = model.rename(tmp_path / "segment.onnx")
+    card = json.loads(model.with_suffix(".json").read_text())
+    segment.with_suffix(".json").write_text(json.dumps({**card, "classes": ["other", "floor", "path"]}))
+    assert check.check_models([segment]).status == check.OK  # a path follower is all it has to be
+    row = check.check_models([segment], appearance=True)
+    assert row.status == check.FAIL
+    assert f"{segment}: `[detect] appearance = \"segment\"` needs a segmentation model with an 'obstacle' class" in row.detail
 
 
 # -- the table ----------------------------------------------------------------------------------
