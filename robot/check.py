@@ -179,6 +179,8 @@ def check_models(paths: Sequence[Path], *, appearance: bool = False) -> Row:
 
     import onnxruntime
 
+    from robot.perception.segment import OBSTACLE_CLASS
+
     problems: list[str] = []
     loaded: list[str] = []
     for path in paths:
@@ -207,10 +209,10 @@ def check_models(paths: Sequence[Path], *, appearance: bool = False) -> Row:
             elif declared != actual:
                 problems.append(f"{path}: {key} are {actual}, the card says {declared}")
         classes = card.get("classes") if isinstance(card, dict) else None
-        if appearance and path.stem == "segment" and (not isinstance(classes, list) or "obstacle" not in classes):
+        if appearance and path.stem == "segment" and (not isinstance(classes, list) or OBSTACLE_CLASS not in classes):
             problems.append(
-                f"{path}: `[detect] appearance = \"segment\"` needs a segmentation model with an 'obstacle' class; "
-                f"its classes are {classes}"
+                f"{path}: `[detect] appearance = \"segment\"` needs a segmentation model with an {OBSTACLE_CLASS!r} "
+                f"class; its classes are {classes}"
             )
             continue
         loaded.append(path.name)

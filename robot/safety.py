@@ -103,13 +103,11 @@ class Safety:
         return float(obstacles.ahead_m), obstacles.t, float(obstacles.ahead_sigma_m)
 
     def camera_ahead_m(self, now: float, board: Board) -> float | None:
-        """The camera's nearest obstacle ahead (from the sonar's face), if fresh."""
-        obstacles = board.obstacles
-        if obstacles is None or obstacles.ahead_m is None or now - obstacles.t > self.frame_stale_s:
+        """The camera's nearest obstacle ahead (from the sonar's face), if confirmed and fresh."""
+        confirmed = self.confirmed_camera(board)
+        if confirmed is None or now - confirmed[1] > self.frame_stale_s:
             return None
-        if obstacles.ahead_frames < self.confirm_frames:
-            return None
-        return float(obstacles.ahead_m)
+        return confirmed[0]
 
     def speed_cap(self, now: float, board: Board) -> float | None:
         """Linear speed allowed by the free space ahead: slow down towards the stop distance."""

@@ -167,8 +167,8 @@ def opencv_method(name: str) -> Method:
 METHODS = ("dctdwt", "dctdwt-literal", "mog2", "knn")
 
 
-def evaluate_cdnet(root: str | Path, *, methods: tuple[str, ...] = METHODS, cfg: DetectConfig | None = None) -> dict:
-    dataset = load_cdnet(root)
+def _runners(methods: tuple[str, ...], shape: tuple[int, int], cfg: DetectConfig | None) -> dict[str, Method]:
+    """Each named method, ready for frames of ``shape`` (the kernels compiled or loaded first)."""
     if any(name.startswith("dctdwt") for name in methods):
         import kernels
 
@@ -176,13 +176,19 @@ def evaluate_cdnet(root: str | Path, *, methods: tuple[str, ...] = METHODS, cfg:
     runners: dict[str, Method] = {}
     for name in methods:
         if name == "dctdwt":
-            runners[name] = dctdwt_method("robust", dataset.shape, cfg)
+            runners[name] = dctdwt_method("robust", shape, cfg)
         elif name == "dctdwt-literal":
-            runners[name] = dctdwt_method("literal", dataset.shape, cfg)
+            runners[name] = dctdwt_method("literal", shape, cfg)
         elif name in ("mog2", "knn"):
             runners[name] = opencv_method(name)
         else:
             raise UsageError(f"`--method` must be one of {', '.join(METHODS)}; got {name!r}")
+    return runners
+
+
+def evaluate_cdnet(root: str | Path, *, methods: tuple[str, ...] = METHODS, cfg: DetectConfig | None = None) -> dict:
+    dataset = load_cdnet(root)
+    runners = _runners(methods, dataset.shape, cfg)
     scores = {name: Score() for name in runners}
     elapsed = {name: 0.0 for name in runners}
     frames = 0
@@ -217,18 +223,7 @@ def evaluate_video(path: str | Path, *, methods: tuple[str, ...] = METHODS, cfg:
     if not ok:
         raise DatasetError(f"{path}: not a video OpenCV can read")
     shape = image.shape[:2]
-    if any(name.startswith("dctdwt") for name in methods):
-        import kernels
-
-        kernels.warm_up()
-    runners: dict[str, Method] = {}
-    for name in methods:
-        if name in ("dctdwt", "dctdwt-literal"):
-            runners[name] = dctdwt_method("robust" if name == "dctdwt" else "literal", shape, cfg)
-        elif name in ("mog2", "knn"):
-            runners[name] = opencv_method(name)
-        else:
-            raise UsageError(f"`--method` must be one of {', '.join(METHODS)}; got {name!r}")
+    runners = _runners(methods, shape, cfg)
     hits = {name: 0 for name in runners}
     elapsed = {name: 0.0 for name in runners}
     frames = 0

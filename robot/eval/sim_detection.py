@@ -148,7 +148,6 @@ def evaluate_world(world: str, *, duration_s: float = 40.0, seed: int = 0) -> di
             table[name].add(_baseline_points(name, gray, roi), labels, prev_gray, gray)
         prev_gray = gray
     return {
-        **_stops(run),
         "world": run.spec.name,
         "duration_s": duration_s,
         "seed": seed,
@@ -159,6 +158,7 @@ def evaluate_world(world: str, *, duration_s: float = 40.0, seed: int = 0) -> di
         **{key: counts.figures() for key, counts in totals.items()},
         "blocks_by_mode": {mode: counts.figures() for mode, counts in by_mode.items()},
         "table2": {name: points.figures() for name, points in table.items()},
+        "stops": _stops(run),
     }
 
 
@@ -177,9 +177,7 @@ def _stops(run: Any) -> dict[str, Any]:
             reading = readings[i][1]
             if reading.state is RangeState.VALID and reading.range_m is not None and reading.range_m >= threshold:
                 camera += 1
-    return {
-        "stops": {"obstacle": len(stops), "camera_only": camera, "collisions": len(run.world.collisions)},
-    }
+    return {"obstacle": len(stops), "camera_only": camera, "collisions": len(run.world.collisions)}
 
 
 @dataclass

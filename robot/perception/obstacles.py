@@ -340,14 +340,15 @@ class ObstacleDetector:
         items, obstacle_mask = self._obstacles(changed, mask, by_change)
         self._previous_changed = changed
         ahead, sigma = self._nearest_ahead(items, corroborated=mode == "moving" and self.cfg.corroborate_moving)
+        # without the cue the output is change detection's alone
+        change_mask = obstacle_mask & change_pixels if appearance is not None else obstacle_mask
         if ahead is None and mode == "warming" and warm:
             assert held is not None
             return Obstacles(t, mode, items, changed, obstacle_mask, held[1], held[2], held[3],
-                             change_mask=obstacle_mask & change_pixels)
+                             change_mask=change_mask)
         self._ahead_frames = self._ahead_frames + 1 if ahead is not None else 0
         if ahead is not None:
             self._held = (t, ahead, sigma, self._ahead_frames)
-        change_mask = obstacle_mask & change_pixels if appearance is not None else obstacle_mask
         return Obstacles(t, mode, items, changed, obstacle_mask, ahead, sigma, self._ahead_frames,
                          change_mask=change_mask)
 
