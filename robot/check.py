@@ -156,63 +156,28 @@ def model_paths(cfg: Config) -> list[Path]:
     return found
 
 
-def _card_shapes(card: Any, key: str) -> dict[str, list[Any]] | None:
-    entries = card.get(key) if isinstance(card, dict) else None
-    if not isinstance(entries, list):
-        return None
-    shapes = {}
-    for entry in entries:
-        if not isinstance(entry, dict) or not isinstance(entry.get("name"), str) or not isinstance(entry.get("shape"), list):
-            return None
-        shapes[entry["name"]] = entry["shape"]
-    return shapes
-
-
 def check_models(paths: Sequence[Path], *, appearance: bool = False) -> Row:
-    """Each model loads in onnxruntime and its inputs and outputs have the names and shapes its
-    model card (``<name>.json`` beside it: ``{"inputs": [{"name", "shape"}], "outputs": ...}``)
-    declares; with ``appearance`` (``[detect] appearance = "segment"``) the segmentation model's
-    classes include the obstacle class the detector takes as its cue."""
+    """Each model loads as start-up loads it (:class:`robot.inference.OnnxModel`: the file, its
+    model card beside it, onnxruntime, and the graph's inputs and outputs against the card's);
+    with ``appearance`` (``[detect] appearance = "segment"``) the segmentation model's classes
+    include the obstacle class the detector takes as its cue."""
     if not paths:
         return Row("models", OK, "no models configured")
-    import json
-
-    import onnxruntime
-
+    from robot.inference import ModelError, OnnxModel
     from robot.perception.segment import OBSTACLE_CLASS
 
     problems: list[str] = []
     loaded: list[str] = []
     for path in paths:
-        card_path = path.with_suffix(".json")
-        if not path.is_file():
-            problems.append(f"{path}: no such file")
-            continue
         try:
-            card = json.loads(card_path.read_text())
-        except FileNotFoundError:
-            problems.append(f"{path}: no model card {card_path}")
+            model = OnnxModel(path, threads=1)
+        except ModelError as exc:
+            problems.append(str(exc))
             continue
-        except (OSError, ValueError) as exc:
-            problems.append(f"{card_path}: cannot read the model card: {exc}")
-            continue
-        try:
-            session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own Fail/InvalidGraph/... types
-            problems.append(f"{path}: onnxruntime cannot load it: {exc}")
-            continue
-        for key, args in (("inputs", session.get_inputs()), ("outputs", session.get_outputs())):
-            declared = _card_shapes(card, key)
-            actual = {arg.name: list(arg.shape) for arg in args}
-            if declared is None:
-                problems.append(f"{card_path}: `{key}` must be a list of {{\"name\", \"shape\"}}")
-            elif declared != actual:
-                problems.append(f"{path}: {key} are {actual}, the card says {declared}")
-        classes = card.get("classes") if isinstance(card, dict) else None
-        if appearance and path.stem == "segment" and (not isinstance(classes, list) or OBSTACLE_CLASS not in classes):
+        if appearance and path.stem == "segment" and OBSTACLE_CLASS not in model.card.classes:
             problems.append(
                 f"{path}: `[detect] appearance = \"segment\"` needs a segmentation model with an {OBSTACLE_CLASS!r} "
-                f"class; its classes are {classes}"
+                f"class; its classes are {list(model.card.classes)}"
             )
             continue
         loaded.append(path.name)

@@ -336,7 +336,10 @@ def write_model(folder: Path, shape: list[int | str], card_shape: list[int | str
     path = folder / "identity.onnx"
     path.write_bytes(identity_onnx(shape))
     if card_shape is not None:
-        card = {"inputs": [{"name": "x", "shape": card_shape}], "outputs": [{"name": "y", "shape": card_shape}]}
+        card = {
+            "name": "identity", "task": "identity",
+            "inputs": [{"name": "x", "shape": card_shape}], "outputs": [{"name": "y", "shape": card_shape}],
+        }  # fmt: skip
         path.with_suffix(".json").write_text(json.dumps(card))
     return path
 
@@ -352,21 +355,21 @@ def test_model_with_other_shapes_than_its_card_fails(tmp_path: Path) -> None:
     model = write_model(tmp_path, [1, 3, 64, 64], [1, 3, 32, 32])
     row = check.check_models([model])
     assert row.status == check.FAIL
-    assert f"{model}: inputs are {{'x': [1, 3, 64, 64]}}, the card says {{'x': [1, 3, 32, 32]}}" in row.detail
+    assert f"{model}: input 'x' expected shape [1, 3, 32, 32] (from its card), found 'x' with shape [1, 3, 64, 64]" in row.detail
 
 
 def test_model_without_a_card_or_file_fails(tmp_path: Path) -> None:
     model = write_model(tmp_path, [4], None)
     row = check.check_models([model, tmp_path / "gone.onnx"])
     assert row.status == check.FAIL
-    assert f"no model card {model.with_suffix('.json')}" in row.detail
-    assert f"{tmp_path / 'gone.onnx'}: no such file" in row.detail
+    assert f"{model.with_suffix('.json')}: model card missing" in row.detail
+    assert f"{tmp_path / 'gone.onnx'}: model file not found" in row.detail
 
 
 def test_broken_model_file_fails(tmp_path: Path) -> None:
     model = tmp_path / "broken.onnx"
     model.write_bytes(b"not protobuf")
-    model.with_suffix(".json").write_text('{"inputs": [], "outputs": []}')
+    model.with_suffix(".json").write_text('{"name": "broken", "task": "identity", "inputs": [], "outputs": []}')
     row = check.check_models([model])
     assert row.status == check.FAIL and "onnxruntime cannot load it" in row.detail
 
