@@ -224,10 +224,10 @@ def i420_from_bgr(bgr: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
-# the latest-frame store both cameras share
+# the latest-frame store every camera shares (the simulator's too)
 
 
-class _FrameFeed:
+class FrameFeed:
     """Keeps the latest frame and wakes the coroutines waiting in :meth:`wait_frame`.
 
     Only ever touched from the event loop's thread.
@@ -416,7 +416,7 @@ class _Handoff:
             _release_finished(self._picam2, job)
 
 
-class Picamera2Camera(_FrameFeed):
+class Picamera2Camera(FrameFeed):
     """The Pi camera through picamera2, delivering the ``lores`` stream as :class:`Frame`.
 
     ``picam2`` is an open ``picamera2.Picamera2`` to use (the driver takes it over and closes
@@ -658,7 +658,7 @@ def numbered_images(folder: Path) -> list[Path]:
     return images
 
 
-class VideoFileCamera(_FrameFeed):
+class VideoFileCamera(FrameFeed):
     """Replays a video file (anything ``cv2.VideoCapture`` reads) or a folder of numbered images.
 
     Frames are resized to ``size``, converted BGR -> I420 -> :class:`Frame` like the Pi's

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.camera import check_timeout
+from drivers.camera import FrameFeed
 from drivers.errors import DriverClosed, DriverConfigError, MotorLinkLost
 from drivers.sim.engine import SimWorld
 from drivers.types import (
@@ -77,7 +77,7 @@ def add_sensor_noise(rgb: np.ndarray, sigma: float, rng: np.random.Generator) ->
     return np.rint(noisy, out=noisy).astype(np.uint8)
 
 
-class SimCamera:
+class SimCamera(FrameFeed):
     """The camera twin: renders the world at ``phase_s + k * frame_period_s`` on the loop clock.
 
     Each frame event advances the world to now, renders RGB, adds sensor noise, converts to
@@ -102,10 +102,7 @@ class SimCamera:
         #: truth for evaluation and datasets: ``world.render_labels()``, ``world.truth()``)
         self.on_frame = on_frame
         self._handle: asyncio.TimerHandle | None = None
-        self._latest: Frame | None = None
-        #: (after_seq, future) of every pending ``wait_frame``
-        self._waiters: list[tuple[int, asyncio.Future[Frame | None]]] = []
-        self._closed = False
+        self._init_feed()
         if not world.render_enabled:
             raise DriverConfigError("world", world, "a SimWorld built with render=True (the camera renders it)")
         self.world = world
@@ -117,8 +114,7 @@ class SimCamera:
         self._rng = np.random.default_rng(seed)
         self._black = np.zeros((self.size[1], self.size[0], 3), dtype=np.uint8)
         self._k = 0
-        #: frames handed out, of which all-black
-        self.frames_delivered = 0
+        #: of the frames handed out (``frames_delivered``), the all-black ones
         self.frames_black = 0
         #: frame times that passed without a frame because of ``camera_stalled``
         self.frames_stalled = 0
@@ -167,46 +163,10 @@ class SimCamera:
             self.frames_black += 1
         else:
             rgb = add_sensor_noise(world.render_rgb(), self.noise_sigma, self._rng)
-        seq = self.frames_delivered + 1
-        frame = frame_from_yuv420(t_frame, seq, yuv420_from_rgb(rgb), self.size)
-        self.frames_delivered = seq
-        self._latest = frame
+        frame = frame_from_yuv420(t_frame, self._next_seq(), yuv420_from_rgb(rgb), self.size)
+        self._publish(frame)  # waiters resume after this call returns, on_frame first
         if self.on_frame is not None:
             self.on_frame(frame, world)
-        still_waiting = []
-        for after_seq, waiter in self._waiters:
-            if waiter.done():
-                continue
-            if seq > after_seq:
-                waiter.set_result(frame)
-            else:
-                still_waiting.append((after_seq, waiter))
-        self._waiters = still_waiting
-
-    def latest(self) -> Frame | None:
-        return self._latest
-
-    async def wait_frame(self, after_seq: int, timeout_s: float) -> Frame | None:
-        """The newest frame once its ``seq > after_seq``, or ``None`` after ``timeout_s`` of
-        loop time; as the real cameras' (``drivers.camera``), a bad ``timeout_s`` is a
-        :class:`DriverConfigError`."""
-        timeout_s = check_timeout("timeout_s", timeout_s)
-        if self._closed:
-            raise DriverClosed("SimCamera is closed")
-        latest = self._latest
-        if latest is not None and latest.seq > after_seq:
-            return latest
-        future: asyncio.Future[Frame | None] = asyncio.get_running_loop().create_future()
-        waiter = (after_seq, future)
-        self._waiters.append(waiter)
-        try:
-            async with asyncio.timeout(timeout_s):
-                return await future
-        except TimeoutError:
-            return None
-        finally:
-            if waiter in self._waiters:
-                self._waiters.remove(waiter)
 
     def close(self) -> None:
         """Stop the frame timer; pending ``wait_frame`` calls return ``None``. Safe to call twice."""
@@ -214,10 +174,7 @@ class SimCamera:
         handle, self._handle = self._handle, None
         if handle is not None:
             handle.cancel()
-        waiters, self._waiters = self._waiters, []
-        for _, waiter in waiters:
-            if not waiter.done():
-                waiter.set_result(None)
+        self._wake_all()
 
     def __enter__(self) -> SimCamera:
         return self
