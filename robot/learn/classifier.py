@@ -252,19 +252,12 @@ def build_model(classes: int) -> Any:
     )  # fmt: skip
 
 
-def _augment(torch: Any, x: Any, generator: Any) -> Any:
-    """Random horizontal flips and light-level gains on a batch of [0, 1] crops."""
-    n = x.shape[0]
-    flip = torch.rand(n, generator=generator) < 0.5
-    x = torch.where(flip[:, None, None, None], x.flip(3), x)
-    gain = 0.75 + 0.5 * torch.rand(n, 1, 1, 1, generator=generator)
-    return (x * gain).clamp(0.0, 1.0)
-
-
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
+        FLIP_AND_GAIN,
         finish_image_classifier,
         fit_image_classifier,
+        flip_and_gain,
         require_torch,
         seed_everything,
     )
@@ -297,7 +290,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     fitted = fit_image_classifier(
         torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-        prepare=lambda x, generator: (_augment(torch, x, generator) - m) / s,
+        prepare=lambda x, generator: (flip_and_gain(torch, x, generator) - m) / s,
         val_x=torch.from_numpy(classifier_input(list(val.images), preprocess)) if val is not None else None,
         val_labels=val.labels if val is not None else None, tag="classifier",
     )
@@ -307,7 +300,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     return finish_image_classifier(
         torch, model, torch.from_numpy(classifier_input(list(report.images[:8]), preprocess)), args.out,
         name="classifier", input_name="crop", preprocess=preprocess, classes=data.classes, dataset=data.dataset,
-        fitted=fitted, augment="horizontal flip p=0.5, light gain U(0.75, 1.25); train boxes also jittered by up to 10 %",
+        fitted=fitted, augment=f"{FLIP_AND_GAIN}; train boxes also jittered by up to 10 %",
         seed=args.seed, threads=args.threads, report_split=data.report,
         score=lambda onnx: score_crops(onnx, report, data.classes),
     )

@@ -52,6 +52,20 @@ def seed_everything(seed: int, threads: int | None = None) -> None:
         torch.set_num_threads(threads)
 
 
+#: what :func:`flip_and_gain` does, for the model cards
+FLIP_AND_GAIN = "horizontal flip p=0.5, light gain U(0.75, 1.25)"
+
+
+def flip_and_gain(torch: Any, x: Any, generator: Any) -> Any:
+    """The image classifiers' augmentation (``place``, ``classifier``): random horizontal flips
+    and light-level gains in [0.75, 1.25] on a batch (N, 3, H, W) of [0, 1] images."""
+    n = x.shape[0]
+    flip = torch.rand(n, generator=generator) < 0.5
+    x = torch.where(flip[:, None, None, None], x.flip(3), x)
+    gain = 0.75 + 0.5 * torch.rand(n, 1, 1, 1, generator=generator)
+    return (x * gain).clamp(0.0, 1.0)
+
+
 def count_parameters(model: Any) -> int:
     return int(sum(p.numel() for p in model.parameters()))
 

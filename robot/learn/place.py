@@ -198,19 +198,12 @@ def build_model(classes: int) -> Any:
     )  # fmt: skip
 
 
-def _augment(torch: Any, x: Any, generator: Any) -> Any:
-    """Random horizontal flips and light-level gains on a batch of [0, 1] images."""
-    n = x.shape[0]
-    flip = torch.rand(n, generator=generator) < 0.5
-    x = torch.where(flip[:, None, None, None], x.flip(3), x)
-    gain = 0.75 + 0.5 * torch.rand(n, 1, 1, 1, generator=generator)
-    return (x * gain).clamp(0.0, 1.0)
-
-
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
+        FLIP_AND_GAIN,
         finish_image_classifier,
         fit_image_classifier,
+        flip_and_gain,
         require_torch,
         seed_everything,
     )
@@ -245,7 +238,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
 
     def prepare(x: Any, generator: Any) -> Any:
-        x = _augment(torch, x, generator)
+        x = flip_and_gain(torch, x, generator)
         if args.normalise == "image":
             x = (x - x.mean(dim=(2, 3), keepdim=True)) / x.std(dim=(2, 3), keepdim=True, correction=0).clamp_min(1e-3)
         return (x - m) / s
@@ -263,7 +256,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     return finish_image_classifier(
         torch, model, torch.from_numpy(place_input(list(report.images[:4]), preprocess)), args.out,
         name="place", input_name="image", preprocess=preprocess, classes=data.classes, dataset=data.dataset,
-        fitted=fitted, augment="horizontal flip p=0.5, light gain U(0.75, 1.25)",
+        fitted=fitted, augment=FLIP_AND_GAIN,
         seed=args.seed, threads=args.threads, report_split=data.report,
         score=lambda onnx: score_images(onnx, report, data.classes),
     )
