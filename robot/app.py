@@ -81,7 +81,7 @@ def segmenter(cfg: Config, follower: ColourPathFollower) -> tuple[Segmenter | No
     """The segmentation network shared by the path follower and the obstacle detector, and
     the index of its obstacle class when ``[detect] appearance = "segment"`` (a model without
     one stops start-up naming the file and its classes)."""
-    from robot.perception.segment import SegmentPathFollower
+    from robot.perception.segment import APPEARANCE_CUE, SegmentPathFollower
 
     net = follower.segmenter if isinstance(follower, SegmentPathFollower) else None
     if cfg.detect.appearance != "segment":
@@ -91,7 +91,7 @@ def segmenter(cfg: Config, follower: ColourPathFollower) -> tuple[Segmenter | No
         from robot.perception.segment import Segmenter
 
         net = Segmenter(OnnxModel(model_path(cfg, "segment"), threads=cfg.models.threads))
-    return net, net.require_obstacle_class('`[detect] appearance = "segment"`')
+    return net, net.require_obstacle_class(APPEARANCE_CUE)
 
 
 def place_classifier(cfg: Config) -> PlaceClassifier | None:

@@ -159,26 +159,25 @@ def model_paths(cfg: Config) -> list[Path]:
 def check_models(paths: Sequence[Path], *, appearance: bool = False) -> Row:
     """Each model loads as start-up loads it (:class:`robot.inference.OnnxModel`: the file, its
     model card beside it, onnxruntime, and the graph's inputs and outputs against the card's);
-    with ``appearance`` (``[detect] appearance = "segment"``) the segmentation model's classes
-    include the obstacle class the detector takes as its cue."""
+    the segmentation model also passes the :class:`robot.perception.segment.Segmenter`'s card
+    checks, and with ``appearance`` (``[detect] appearance = "segment"``) has the obstacle class
+    the detector takes as its cue."""
     if not paths:
         return Row("models", OK, "no models configured")
     from robot.inference import ModelError, OnnxModel
-    from robot.perception.segment import OBSTACLE_CLASS
+    from robot.perception.segment import APPEARANCE_CUE, Segmenter
 
     problems: list[str] = []
     loaded: list[str] = []
     for path in paths:
         try:
             model = OnnxModel(path, threads=1)
+            if path.stem == "segment":
+                net = Segmenter(model)
+                if appearance:
+                    net.require_obstacle_class(APPEARANCE_CUE)
         except ModelError as exc:
             problems.append(str(exc))
-            continue
-        if appearance and path.stem == "segment" and OBSTACLE_CLASS not in model.card.classes:
-            problems.append(
-                f"{path}: `[detect] appearance = \"segment\"` needs a segmentation model with an {OBSTACLE_CLASS!r} "
-                f"class; its classes are {list(model.card.classes)}"
-            )
             continue
         loaded.append(path.name)
     if problems:

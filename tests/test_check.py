@@ -386,11 +386,28 @@ def test_the_firmware_s_models_are_checked_and_the_colour_follower_needs_none() 
     assert row == check.Row("models", check.OK, "1 loaded with the shapes their cards declare: segment.onnx")
 
 
+def write_segment_model(folder: Path, card: dict) -> Path:
+    """An identity graph (batch, 3, 96, 128) -> same, as ``segment.onnx`` with ``card`` over a
+    three-class segmentation card (other, floor, path)."""
+    model = write_model(folder, ["batch", 3, 96, 128], ["batch", 3, 96, 128])
+    segment = model.rename(folder / "segment.onnx")
+    base = json.loads(model.with_suffix(".json").read_text())
+    preprocess = {"size": [128, 96], "channels": "rgb", "layout": "NCHW", "path_class": "path"}
+    segment.with_suffix(".json").write_text(json.dumps({
+        **base, "task": "segmentation", "classes": ["other", "floor", "path"], "preprocess": preprocess, **card,
+    }))  # fmt: skip
+    return segment
+
+
+def test_the_segment_model_is_checked_as_the_follower_checks_it(tmp_path: Path) -> None:
+    segment = write_segment_model(tmp_path, {"task": "identity"})
+    row = check.check_models([segment])
+    assert row.status == check.FAIL
+    assert f"{segment}: the card's task is 'identity'; a path follower needs a 'segmentation' model" in row.detail
+
+
 def test_the_appearance_cue_needs_a_segment_model_with_an_obstacle_class(tmp_path: Path) -> None:
-    model = write_model(tmp_path, [1, 3, "n"], [1, 3, "n"])
-    segment = model.rename(tmp_path / "segment.onnx")
-    card = json.loads(model.with_suffix(".json").read_text())
-    segment.with_suffix(".json").write_text(json.dumps({**card, "classes": ["other", "floor", "path"]}))
+    segment = write_segment_model(tmp_path, {})
     assert check.check_models([segment]).status == check.OK  # a path follower is all it has to be
     row = check.check_models([segment], appearance=True)
     assert row.status == check.FAIL

@@ -33,6 +33,8 @@ from robot.state import Frame, PathEstimate
 TASK = "segmentation"
 #: the class the obstacle detector takes as its appearance cue, when the model has it
 OBSTACLE_CLASS = "obstacle"
+#: the setting that makes the detector take it (what :meth:`Segmenter.require_obstacle_class` names)
+APPEARANCE_CUE = '`[detect] appearance = "segment"`'
 
 
 @dataclass(frozen=True)
