@@ -157,12 +157,16 @@ def _with_noise(x: np.ndarray, sigma: float, rng: np.random.Generator) -> np.nda
     return np.ascontiguousarray(x + rng.normal(0.0, sigma, x.shape), dtype=np.float32)
 
 
+def _warmup_frames(x: np.ndarray, rng: np.random.Generator, n: int = 30) -> np.ndarray:
+    """``n`` noisy frames of ``x`` as the camera gives the warm-up: 8-bit, (n, H, W)."""
+    return np.stack([np.clip(np.rint(_with_noise(x, 2.0, rng)), 0, 255).astype(np.uint8) for _ in range(n)])
+
+
 def _cases(width: int, height: int, seed: int) -> dict[str, _Case]:
     """Per kernel: (fast call, reference call doing the same work, parallel call or None)."""
     rng = np.random.default_rng(seed)
     background = scene(width, height, seed)
-    # the warm-up's frames as the camera gives them: 8-bit
-    frames = np.stack([np.clip(np.rint(_with_noise(background, 2.0, rng)), 0, 255).astype(np.uint8) for _ in range(30)])
+    frames = _warmup_frames(background, rng)
     bg = kernels.background_init(frames)
     cur = _with_noise(background, 2.0, rng)
     cur[height // 3 : height // 3 + 48, width // 3 : width // 3 + 64] = 235.0  # an obstacle
@@ -315,7 +319,7 @@ def compare_modes(
     """
     rng = np.random.default_rng(seed)
     base = scene(width, height, seed)
-    bg = kernels.background_init(np.stack([np.clip(np.rint(_with_noise(base, 2.0, rng)), 0, 255).astype(np.uint8) for _ in range(30)]))
+    bg = kernels.background_init(_warmup_frames(base, rng))
     grid = (height // 8, width // 8)
     obstacle = np.zeros(grid, bool)
     rows = slice(grid[0] // 3, grid[0] // 3 + 6)
