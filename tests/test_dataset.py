@@ -176,6 +176,20 @@ def test_variant_draws_room_looks_from_the_kind_palette() -> None:
     assert all(t in TEXTURES for p in ROOM_KIND_PALETTES.values() for t in (*p.walls, *p.floors))
 
 
+def test_fixed_looks_keep_the_building_and_change_the_visit() -> None:
+    spec = load_world("office")
+    a = variant_spec(spec, episode_rng("office", 1), keep_looks=True)
+    b = variant_spec(spec, episode_rng("office", 2), keep_looks=True)
+    # the rooms and the file's own obstacles look as the world file says, on every visit
+    assert a.rooms == b.rooms == spec.rooms
+    for variant in (a, b):
+        own = {o.name: o for o in variant.obstacles}
+        assert all(own[o.name].colour == o.colour for o in spec.obstacles)
+    # the clutter does not: other extra obstacles on another visit
+    extras = [sorted((o.name, o.at) for o in v.obstacles if o.name.startswith("extra")) for v in (a, b)]
+    assert extras[0] and extras[1] and extras[0] != extras[1]
+
+
 def test_every_bundled_world_has_kinds_and_at_least_eight_worlds() -> None:
     names = bundled_worlds()
     assert len(names) >= 8
@@ -261,6 +275,21 @@ def test_val_seeds_hold_out_randomisations_of_the_training_worlds(tmp_path: Path
     assert {f.world for f in ds.frames("train")} | {f.world for f in ds.frames("val")} == {"office", "corridor"}
 
 
+def test_test_seeds_hold_out_later_visits_of_the_training_buildings(tmp_path: Path) -> None:
+    from robot.learn.dataset import write_dataset
+
+    plan = make_plan(["office"], [0, 1, 2], 3, [], [], 0.0, val_seeds=[1], test_seeds=[2], looks="fixed")
+    assert [plan.split_of("office", s) for s in (0, 1, 2)] == ["train", "val", "test"]
+    write_dataset(tmp_path / "d", plan)
+    ds = open_dataset(tmp_path / "d")
+    assert {s: [p.name for p in ds.episodes(s)] for s in ("train", "val", "test")} == {
+        "train": ["office-s0"], "val": ["office-s1"], "test": ["office-s2"]}
+    assert ds.meta["generator"]["test_seeds"] == [2] and ds.meta["generator"]["looks"] == "fixed"
+    # every room of the building is a room of the file, whatever the split
+    rooms = {f"office/{r.name}" for r in load_world("office").rooms}
+    assert {f.room for f in ds.frames()} <= rooms
+
+
 def test_same_seed_same_frames_other_seed_other_frames() -> None:
     spec = load_world("corridor")
 
@@ -316,8 +345,12 @@ def _main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
         (["--augment", "1.5"], "`--augment` must be a fraction in [0, 1]; got 1.5"),
         (["--worlds", "office,,corridor"], "without empty entries"),
         (["--seeds", "0,1", "--val-seeds", "2"], "`--val-seeds`: 2 is not one of the --seeds (0,1)"),
-        (["--seeds", "0,1", "--val-seeds", "0-1"], "`--val-seeds` takes every seed"),
+        (["--seeds", "0,1", "--val-seeds", "0-1"], "`--val-seeds`/`--test-seeds` take every seed"),
         (["--val-seeds", "x"], "`--val-seeds` must be"),
+        (["--seeds", "0-2", "--val-seeds", "1", "--test-seeds", "1"], "`--val-seeds` and `--test-seeds` share 1"),
+        (["--seeds", "0-2", "--val-seeds", "1", "--test-seeds", "0,2"], "take every seed"),
+        (["--seeds", "0,1", "--test-seeds", "5"], "`--test-seeds`: 5 is not one of the --seeds (0,1)"),
+        (["--looks", "random"], "argument --looks: invalid choice: 'random'"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(argv: list[str], needle: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,

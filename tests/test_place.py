@@ -27,11 +27,13 @@ WALL = {"corridor": (60, 90, 200), "office": (200, 120, 50)}
 SIZE = (80, 60)
 
 
-def write_fixture_dataset(root: Path, frames: dict[str, int] | None = None, seed: int = 0) -> Path:
-    """A robot-dataset/1 folder: walls coloured by room kind, a floor, red boxes and blue bins."""
+def write_fixture_dataset(root: Path, frames: dict[str, int] | None = None, seed: int = 0,
+                          worlds: dict[str, list[str]] | None = None) -> Path:
+    """A robot-dataset/1 folder: walls coloured by room kind, a floor, red boxes and blue bins.
+    ``worlds``: each split's worlds (default: four worlds, one test world never trained on)."""
     frames = frames or {"train": 24, "val": 8, "test": 12}
     rng = np.random.default_rng(seed)
-    worlds = {"train": ["w_a", "w_b"], "val": ["w_c"], "test": ["w_d"]}
+    worlds = worlds or {"train": ["w_a", "w_b"], "val": ["w_c"], "test": ["w_d"]}
     index_texts = []
     for split, count in frames.items():
         for world in worlds[split]:
@@ -255,6 +257,32 @@ def test_bad_data_folders_are_usage_errors(tmp_path: Path) -> None:
     (data / "dataset.json").write_text(json.dumps(meta))
     with pytest.raises(UsageError, match="dataset.json: `format` must be 'robot-dataset/1'"):
         load_place_data(data, (32, 24), holdout=0.2, seed=0)
+
+
+def test_room_classes_tell_one_buildings_rooms_apart(tmp_path: Path) -> None:
+    """--classes room: the classes are the rooms (world/room) of the training frames, the card
+    says so, and eval labels the test frames the same way."""
+    from robot.eval.place import evaluate
+    from robot.learn import place
+
+    building = {"train": ["w_a"], "val": ["w_a"], "test": ["w_a"]}
+    data = write_fixture_dataset(tmp_path / "data", worlds=building)
+    out = tmp_path / "rooms.onnx"
+    metrics = place.train(train_args("place", data, out, "--classes", "room", "--epochs", "6", "--batch-size", "8"))
+    card = read_card(out)
+    assert card.classes == ("w_a/corridor", "w_a/office")
+    assert card.dataset["classes_from"] == "room"
+    assert metrics["accuracy"] >= 0.9
+    assert set(metrics["per_class"]) == {"w_a/corridor", "w_a/office"}
+    again = evaluate(eval_args(data, out))
+    assert again["accuracy"] == metrics["accuracy"] and again["per_class"] == metrics["per_class"]
+    # a test room the training frames never showed is named, not guessed
+    other = write_fixture_dataset(tmp_path / "other", worlds={"train": ["w_a"], "val": ["w_a"], "test": ["w_z"]})
+    with pytest.raises(UsageError, match=r"room 'w_z/corridor' is not one of \['w_a/corridor', 'w_a/office'\]"):
+        place.load_place_data(other, (32, 24), holdout=0.2, seed=0, key="room")
+    folders = write_class_folders(tmp_path / "folders")
+    with pytest.raises(UsageError, match="`--classes room` is for rendered datasets"):
+        place.load_place_data(folders, (32, 24), holdout=0.2, seed=0, key="room")
 
 
 def test_size_flag_is_checked() -> None:

@@ -47,10 +47,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="frames per world, spread evenly over the seeds (default 300)")
     p.add_argument("--seeds", default="0,1,2", help="episode seeds, comma-separated or a range 0-9 (default 0,1,2)")
     p.add_argument("--split-test", default=None,
-                   help="comma-separated worlds held out for testing (default: office_c,atrium); never trained on")
-    p.add_argument("--split-val", default=None, help="comma-separated worlds for validation (default: lab_b)")
+                   help="comma-separated worlds held out for testing (default: office_c,atrium; \"\" for none); never trained on")
+    p.add_argument("--split-val", default=None, help="comma-separated worlds for validation (default: lab_b; \"\" for none)")
     p.add_argument("--val-seeds", default="",
                    help="seeds whose episodes of the training worlds go to val (held-out randomisations; default none)")
+    p.add_argument("--test-seeds", default="",
+                   help="seeds whose episodes of the training worlds go to test (later visits of trained buildings; default none)")
+    p.add_argument("--looks", choices=("kind", "fixed"), default="kind",
+                   help="kind: each episode draws the rooms' looks from their kinds' palettes (default); "
+                        "fixed: the rooms keep the world file's looks (one building visited again)")
     p.add_argument("--augment", type=float, default=0.4,
                    help="fraction of frames given paper 000's augmentations (default 0.4)")
     p.add_argument("--height-jitter-m", type=float, default=0.01,
@@ -67,12 +72,14 @@ def run(args: argparse.Namespace) -> int:
     from robot.learn.dataset import make_plan, prepare_out, write_dataset
 
     worlds = _names("--worlds", args.worlds) if args.worlds is not None else bundled_worlds()
-    test = _names("--split-test", args.split_test) if args.split_test is not None else None
+    test = _names("--split-test", args.split_test) if args.split_test else ([] if args.split_test == "" else None)
     val = _names("--split-val", args.split_val) if args.split_val else ([] if args.split_val == "" else None)
     plan = make_plan(
         worlds, _seeds(args.seeds), args.frames_per_world, test, val, args.augment,
         height_jitter_m=args.height_jitter_m, pitch_jitter_deg=args.pitch_jitter_deg,
         val_seeds=_seeds(args.val_seeds, "--val-seeds") if args.val_seeds else (),
+        test_seeds=_seeds(args.test_seeds, "--test-seeds") if args.test_seeds else (),
+        looks=args.looks,
     )
     prepare_out(args.out, args.overwrite)
     tty = sys.stderr.isatty()

@@ -69,7 +69,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"`robot eval place` needs --data DIR (the card's dataset {str(data)!r} is not here)")
     size = tuple(card.preprocess["size"])
     if is_rendered_dataset(data):
-        part = rendered_split(data, "test", card.classes, size)
+        part = rendered_split(data, "test", card.classes, size, key=str(card.dataset.get("classes_from", "place")))
         split = "test"
     else:
         folder = open_class_folder(data)

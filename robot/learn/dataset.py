@@ -39,6 +39,8 @@ RECORD_KEYS: tuple[str, ...] = ("frame", "t", "world", "room", "place", "pose", 
 #: held out by default: never trained on (test) and used for model selection (val); every
 #: room kind appears in the training worlds and in the test worlds
 DEFAULT_TEST_WORLDS: tuple[str, ...] = ("office_c", "atrium")
+#: ``robot dataset --looks``: rooms drawn from their kinds' palettes per episode, or the world file's looks
+LOOKS: tuple[str, ...] = ("kind", "fixed")
 DEFAULT_VAL_WORLDS: tuple[str, ...] = ("lab_b",)
 
 
@@ -213,12 +215,22 @@ class Plan:
     #: seeds whose episodes of the training worlds go to ``val`` instead (held-out
     #: randomisations of the trained layouts, beside or instead of validation worlds)
     val_seeds: tuple[int, ...] = ()
+    #: seeds whose episodes of the training worlds go to ``test`` (later visits of the trained
+    #: buildings: the per-building protocol of paper 000's room classifier)
+    test_seeds: tuple[int, ...] = ()
+    #: ``kind``: every episode draws its rooms' looks from their kinds' palettes; ``fixed``:
+    #: the rooms keep the world file's looks (one building visited again and again)
+    looks: str = "kind"
 
     def split_of(self, world: str, seed: int) -> str:
         """The split the episode of ``world`` with ``seed`` belongs to."""
         for split, worlds in self.splits.items():
             if world in worlds:
-                return "val" if split == "train" and seed in self.val_seeds else split
+                if split == "train" and seed in self.val_seeds:
+                    return "val"
+                if split == "train" and seed in self.test_seeds:
+                    return "test"
+                return split
         raise KeyError(world)
 
     def frames_per_episode(self) -> int:
@@ -228,7 +240,7 @@ class Plan:
 def make_plan(worlds: Sequence[str], seeds: Sequence[int], frames_per_world: int,
               test: Sequence[str] | None, val: Sequence[str] | None, augment: float = 0.4,
               *, height_jitter_m: float = 0.01, pitch_jitter_deg: float = 2.0,
-              val_seeds: Sequence[int] = ()) -> Plan:
+              val_seeds: Sequence[int] = (), test_seeds: Sequence[int] = (), looks: str = "kind") -> Plan:
     """Check the arguments, load the worlds (each room needs a ``kind``) and split them by
     name; :class:`UsageError` names the flag or world file at fault."""
     from drivers.sim.world import WorldError, load_world
@@ -273,14 +285,20 @@ def make_plan(worlds: Sequence[str], seeds: Sequence[int], frames_per_world: int
     train = [w for w in names if w not in test and w not in val]
     if not train:
         raise UsageError("`--split-test`/`--split-val` leave no world to train on; keep at least one world out of them")
-    for s in val_seeds:
-        if s not in seeds:
-            raise UsageError(f"`--val-seeds`: {s} is not one of the --seeds ({','.join(map(str, seeds))})")
-    if val_seeds and set(seeds) <= set(val_seeds):
-        raise UsageError("`--val-seeds` takes every seed; keep at least one seed of the training worlds for training")
+    for flag, chosen_seeds in (("--val-seeds", val_seeds), ("--test-seeds", test_seeds)):
+        for s in chosen_seeds:
+            if s not in seeds:
+                raise UsageError(f"`{flag}`: {s} is not one of the --seeds ({','.join(map(str, seeds))})")
+    shared = sorted(set(val_seeds) & set(test_seeds))
+    if shared:
+        raise UsageError(f"`--val-seeds` and `--test-seeds` share {','.join(map(str, shared))}; a seed goes to one split")
+    if (val_seeds or test_seeds) and set(seeds) <= set(val_seeds) | set(test_seeds):
+        raise UsageError("`--val-seeds`/`--test-seeds` take every seed; keep at least one seed of the training worlds for training")
+    if looks not in LOOKS:
+        raise UsageError(f"`--looks` must be one of {', '.join(LOOKS)}; got {looks!r}")
     return Plan(
         sources, tuple(seeds), frames_per_world, {"train": train, "val": list(val), "test": list(test)}, augment,
-        height_jitter_m, pitch_jitter_deg, tuple(sorted(set(val_seeds))),
+        height_jitter_m, pitch_jitter_deg, tuple(sorted(set(val_seeds))), tuple(sorted(set(test_seeds))), looks,
     )
 
 
@@ -324,7 +342,7 @@ def write_dataset(out: Path, plan: Plan, *, generator: dict[str, Any] | None = N
             (episode / "labels").mkdir(parents=True, exist_ok=True)
             lines = []
             with EpisodeRenderer(
-                spec, body, seed, augment_fraction=plan.augment,
+                spec, body, seed, augment_fraction=plan.augment, keep_looks=plan.looks == "fixed",
                 height_jitter_m=plan.height_jitter_m, pitch_jitter_deg=plan.pitch_jitter_deg,
             ) as renderer:
                 for _ in range(per_episode):
@@ -352,7 +370,8 @@ def write_dataset(out: Path, plan: Plan, *, generator: dict[str, Any] | None = N
         "places": list(ROOM_KINDS),
         "splits": plan.splits,
         "generator": {"command": "robot dataset", "worlds": list(plan.worlds.values()), "seeds": list(plan.seeds),
-                      "val_seeds": list(plan.val_seeds), "frames_per_world": plan.frames_per_world, "frames_per_episode": per_episode,
+                      "val_seeds": list(plan.val_seeds), "test_seeds": list(plan.test_seeds), "looks": plan.looks,
+                      "frames_per_world": plan.frames_per_world, "frames_per_episode": per_episode,
                       "augment": plan.augment, "height_jitter_m": plan.height_jitter_m,
                       "pitch_jitter_deg": plan.pitch_jitter_deg, **(generator or {})},
         "counts": counts,

@@ -9,9 +9,11 @@ softmax: it returns one probability per place class.
 
 Data (``--data``):
 
-* a rendered dataset (robot-dataset/1): the classes are ``dataset.json``'s ``places``; trains
+* a rendered dataset (robot-dataset/1): the classes are ``dataset.json``'s ``places`` (room
+  kinds), or with ``--classes room`` the rooms themselves (``world/room``: a building's rooms,
+  as in paper 000's Table I, for a dataset rendered with ``--looks fixed --test-seeds``); trains
   on the ``train`` split, keeps the epoch with the best ``val`` accuracy, reports the ``test``
-  split (held-out worlds);
+  split (held-out worlds, or held-out visits);
 * one folder per class of real images: holds out ``--holdout`` of each class (seeded,
   stratified), trains on the rest for ``--epochs``, reports the held-out part.
 
@@ -42,6 +44,8 @@ from robot.perception.place import place_input, shrink
 
 #: (W, H) of the committed model's input: 1/10 of the 320x240 camera frame
 DEFAULT_SIZE = (32, 24)
+#: a rendered frame record's keys a class can come from: the room kind, or the room itself
+LABEL_KEYS: tuple[str, ...] = ("place", "room")
 #: light level (x nominal, ``lighting.level`` of a frame record) bins for the per-lighting figures
 LIGHTING_BINS: tuple[tuple[str, float, float], ...] = (
     ("dim", 0.0, 0.7),
@@ -69,6 +73,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--normalise", choices=("dataset", "image"), default="dataset",
                    help="per-channel normalisation by the training set's statistics (default) or by each image's own")
     p.add_argument("--holdout", type=float, default=0.2, help="class folders: held-out fraction per class (default 0.2)")
+    p.add_argument("--classes", choices=LABEL_KEYS, default="place",
+                   help="rendered data: what a class is, the room kind (`place`, default) or the room itself "
+                        "(`room`, world/room name: one building's rooms, paper 000's Table I)")
 
 
 # -- data ---------------------------------------------------------------------------------------
@@ -103,16 +110,18 @@ def _stack(images: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
     return np.stack(images) if images else np.zeros((0, size[1], size[0], 3), np.uint8)
 
 
-def rendered_split(root: Path, split: str, classes: tuple[str, ...], size: tuple[int, int], every: int = 1) -> PlaceImages:
+def rendered_split(root: Path, split: str, classes: tuple[str, ...], size: tuple[int, int], every: int = 1,
+                   key: str = "place") -> PlaceImages:
+    """The frames of ``split``, labelled by their record's ``key`` (``place`` or ``room``)."""
     index = {name: i for i, name in enumerate(classes)}
     images, labels, lighting, sources = [], [], [], []
     for n, (folder, record) in enumerate(rendered_frames(root, split)):
         if n % every:
             continue
-        place = record.get("place")
+        place = record.get(key)
         if place not in index:
             raise UsageError(
-                f"{folder / 'index.jsonl'}: frame {record['frame']}: place {place!r} is not one of {list(classes)}"
+                f"{folder / 'index.jsonl'}: frame {record['frame']}: {key} {place!r} is not one of {list(classes)}"
             )
         path = frame_image(folder, record)
         images.append(shrink(read_rgb(path), size))
@@ -138,17 +147,29 @@ class PlaceData:
     report: str
 
 
-def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: int, every: int = 1) -> PlaceData:
+def room_classes(root: Path) -> tuple[str, ...]:
+    """The rooms (``world/room``) the ``train`` split of a rendered dataset shows, sorted."""
+    rooms = sorted({str(record.get("room")) for _folder, record in rendered_frames(root, "train") if record.get("room")})
+    if len(rooms) < 2:
+        raise UsageError(f"--data {root}: `--classes room` needs frames of at least two rooms in the train split; got {rooms}")
+    return tuple(rooms)
+
+
+def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: int, every: int = 1,
+                    key: str = "place") -> PlaceData:
     root = Path(root)
     if is_rendered_dataset(root):
         meta = read_meta(root)
-        classes = tuple(meta.get("places") or ())
-        if len(classes) < 2:
-            raise UsageError(f"{root / 'dataset.json'}: `places` must list at least two room kinds; got {list(classes)}")
+        if key == "room":
+            classes = room_classes(root)
+        else:
+            classes = tuple(meta.get("places") or ())
+            if len(classes) < 2:
+                raise UsageError(f"{root / 'dataset.json'}: `places` must list at least two room kinds; got {list(classes)}")
         splits = {
-            "train": rendered_split(root, "train", classes, size, every),
-            "val": rendered_split(root, "val", classes, size),
-            "test": rendered_split(root, "test", classes, size),
+            "train": rendered_split(root, "train", classes, size, every, key),
+            "val": rendered_split(root, "val", classes, size, key=key),
+            "test": rendered_split(root, "test", classes, size, key=key),
         }
         for name, part in splits.items():
             if not len(part):
@@ -160,8 +181,11 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
             "worlds": meta.get("splits", {}),
             "frames": {name: len(part) for name, part in splits.items()},
             "train_every": every,
+            "classes_from": key,
         }
         return PlaceData(classes, splits, dataset, "test")
+    if key != "place":
+        raise UsageError(f"--data {root}: `--classes {key}` is for rendered datasets; a class folder's classes are its sub-folders")
     folder = open_class_folder(root)
     kept, held = stratified_split(folder.labels, holdout, seed)
     dataset = {
@@ -216,7 +240,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             f"{args.every}, {args.lr}"
         )
     size = tuple(args.size)
-    data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every)
+    data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every, key=args.classes)
     train_part = data.splits["train"]
     raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2).float() / 255.0
     if args.normalise == "image":

@@ -200,16 +200,23 @@ def _tape_distance(spec: WorldSpec, shape: Shape2D) -> float:
     return min(shape_distance(shape, Shape2D((a, b), 0.0)) for a, b in zip(pts, pts[1:], strict=False))
 
 
-def variant_spec(spec: WorldSpec, rng: np.random.Generator, *, extra_obstacles: tuple[int, int] = (3, 7)) -> WorldSpec:
+def variant_spec(spec: WorldSpec, rng: np.random.Generator, *, extra_obstacles: tuple[int, int] = (3, 7),
+                 keep_looks: bool = False) -> WorldSpec:
     """A randomised variant of ``spec`` for one episode (see the module docstring).
 
     A room keeps its file's texture with probability 0.5 when that preset is in its kind's
     palette, and otherwise draws one from the palette; either way the colours are jittered.
+    With ``keep_looks`` the episode is another visit to the same building: the rooms keep the
+    file's walls, floors and wall heights and its obstacles their colours; the walkers, the
+    extra clutter (and, per frame, the light, the camera and the sensor) still change.
     """
     kinds = room_kinds(spec)
     extra: list[tuple[str, TexturePreset]] = []
     rooms = []
     for i, room in enumerate(spec.rooms):
+        if keep_looks:
+            rooms.append(room)
+            continue
         palette = ROOM_KIND_PALETTES[kinds[room.name]]
         picks = []
         for part, current, choices in (("wall", room.wall_texture, palette.walls), ("floor", room.floor_texture, palette.floors)):
@@ -221,7 +228,7 @@ def variant_spec(spec: WorldSpec, rng: np.random.Generator, *, extra_obstacles: 
                                          wall_height_m=float(rng.uniform(*palette.wall_height_m))))
     obstacles: list[Obstacle] = []
     for ob in spec.obstacles:
-        colour = _class_colour(ob.cls, ob.colour, rng)
+        colour = ob.colour if keep_looks else _class_colour(ob.cls, ob.colour, rng)
         at = ob.position_at(float(rng.uniform(0.0, 120.0))) if ob.moving else ob.at
         obstacles.append(Obstacle(name=ob.name, cls=ob.cls, shape=ob.shape, at=at, yaw_deg=ob.yaw_deg, colour=colour,
                                   size_m=ob.size_m, radius_m=ob.radius_m, height_m=None if ob.shape == "box" else ob.height_m))
@@ -581,6 +588,7 @@ class EpisodeRenderer:
     def __init__(
         self, spec: WorldSpec, body: RobotBody, seed: int, *, augment_fraction: float = 0.4,
         height_jitter_m: float = CAMERA_HEIGHT_JITTER_M, pitch_jitter_deg: float = CAMERA_PITCH_JITTER_DEG,
+        keep_looks: bool = False,
     ) -> None:
         from drivers.sim.engine import SimWorld
 
@@ -592,7 +600,7 @@ class EpisodeRenderer:
         self.rng = episode_rng(spec.name, seed)
         self.augment_fraction = augment_fraction
         self.kinds = room_kinds(spec)
-        self.spec = variant_spec(spec, self.rng)
+        self.spec = variant_spec(spec, self.rng, keep_looks=keep_looks)
         self.sim = SimWorld(self.spec, body, seed=seed, render=False, wheel_noise=0.0)
         import mujoco
 
