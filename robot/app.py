@@ -37,7 +37,7 @@ from robot.safety import Safety, TaskHealth
 from robot.state import Board, Command, SafetyVerdict
 
 if TYPE_CHECKING:
-    from robot.perception.place import PlaceClassifier
+    from robot.perception.place import PlaceClassifier, RoomFilter
     from robot.perception.segment import Segmentation, Segmenter
     from robot.state import Frame
 
@@ -134,6 +134,11 @@ class Firmware:
         #: the newest frame's segmentation job, shared by the path and detect tasks
         self._segment_job: tuple[int, asyncio.Future[Segmentation]] | None = None
         self.place = place_classifier(cfg)
+        self.place_filter: RoomFilter | None = None
+        if self.place is not None:
+            from robot.perception.place import RoomFilter
+
+            self.place_filter = RoomFilter(self.place.classes, cfg.models.place_dwell_s)
         self.detector = ObstacleDetector(
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
         )
@@ -229,6 +234,8 @@ class Firmware:
             return
         self._last_place_seq = frame.seq
         estimate = await self.runtime.compute("place", self.place.classify, frame)
+        if self.place_filter is not None:
+            estimate = self.place_filter.update(estimate)
         self.board.place = estimate
         tick.input_age("frame", self.runtime.now() - frame.t)
         self.recorder.write("place", estimate.t, estimate)

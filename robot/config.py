@@ -258,6 +258,8 @@ class ModelsConfig:
     path_follower: str = field(default="segment", metadata=_choice("segment", "colour"))
     #: run the room classifier (`place`) on the newest frame at `[loop] place_hz`; the status's `room`
     place: str = field(default="off", metadata=_choice("on", "off"))
+    #: the room estimate's filter: the mean time the robot stays in one room (0: each frame alone)
+    place_dwell_s: float = field(default=10.0, metadata=_num(0.0, 3600.0, unit="s"))
 
 
 @dataclass(frozen=True)

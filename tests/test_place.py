@@ -18,6 +18,7 @@ import pytest
 
 from robot.errors import UsageError
 from robot.inference import ModelError, OnnxModel, read_card
+from robot.perception.place import PlaceEstimate, RoomFilter
 from robot.state import Frame
 
 PLACES = ("corridor", "office")
@@ -343,6 +344,9 @@ def test_the_firmware_runs_the_room_classifier_at_its_rate_and_reports_the_room(
     assert 10 <= len(estimates) <= 13  # 4 Hz over 3 s
     classes = json.loads(model.with_suffix(".json").read_text())["classes"]
     assert all(e.place in classes and abs(sum(e.probabilities) - 1) < 1e-4 for _, e in estimates)
+    # the published estimate is the filtered belief; the frame's own probabilities ride along
+    assert all(len(e.frame_probabilities) == len(classes) for _, e in estimates)
+    assert all(e.place == classes[int(np.argmax(e.probabilities))] for _, e in estimates)
     assert run.firmware.board.place is estimates[-1][1]
     assert run.firmware.loop.tasks["place"].stats.overruns == 0
 
@@ -368,3 +372,58 @@ def test_the_service_status_reports_the_room_the_classifier_sees(trained: tuple[
         status = request(cfg.service.socket_path, {"op": "status"})[0]["status"]
         assert status["room"] in classes
         assert status["tasks"]["place"]["hz"] == pytest.approx(cfg.loop.place_hz, abs=1.0)
+
+
+def _frame(t: float, p: list[float]) -> PlaceEstimate:
+    return PlaceEstimate(t, "", 0.0, tuple(p))
+
+
+def test_room_filter_rides_out_single_wrong_frames_and_follows_a_real_change() -> None:
+    rooms = ("Corridor", "Lab", "Office")
+    f = RoomFilter(rooms, dwell_s=10.0)
+    lab, office = [0.1, 0.8, 0.1], [0.05, 0.15, 0.8]
+    out = [f.update(_frame(0.5 * k, lab)) for k in range(10)]
+    assert all(e.place == "Lab" for e in out)
+    # one confident wrong frame does not move the estimate
+    assert f.update(_frame(5.0, [0.02, 0.03, 0.95])).place == "Lab"
+    # a real change of room wins within a few frames at 2 Hz
+    changed = [f.update(_frame(5.5 + 0.5 * k, office)).place for k in range(4)]
+    assert changed[-1] == "Office" and "Office" in changed[:3]
+    e = f.update(_frame(8.0, office))
+    assert e.frame_probabilities == tuple(office) and abs(sum(e.probabilities) - 1) < 1e-9
+    assert e.probability > 0.8
+
+
+def test_room_filter_forgets_over_a_long_gap_and_zero_dwell_passes_frames_through() -> None:
+    rooms = ("Corridor", "Lab")
+    f = RoomFilter(rooms, dwell_s=5.0)
+    for k in range(20):
+        f.update(_frame(0.5 * k, [0.9, 0.1]))
+    # after many dwell times without frames the next frame decides alone
+    late = f.update(_frame(100.0, [0.3, 0.7]))
+    assert late.place == "Lab" and late.probability == pytest.approx(0.7, abs=1e-3)
+    raw = RoomFilter(rooms, dwell_s=0.0)
+    raw.update(_frame(0.0, [0.9, 0.1]))
+    assert raw.update(_frame(0.5, [0.4, 0.6])).probabilities == pytest.approx((0.4, 0.6))
+    with pytest.raises(ValueError, match="expected 2 probabilities"):
+        raw.update(_frame(1.0, [0.2, 0.3, 0.5]))
+    with pytest.raises(ValueError, match="dwell_s must be >= 0"):
+        RoomFilter(rooms, dwell_s=-1.0)
+
+
+def test_eval_on_a_drive_scores_the_frames_against_the_simulators_room(trained: tuple[Path, Path, dict]) -> None:
+    """``robot eval place --world``: frames at place_hz until the goal, labelled with the room
+    the simulator has the robot in (its kind for a kinds model), each alone and filtered."""
+    from robot.eval.place import evaluate_drive
+
+    _, model, _ = trained
+    result = evaluate_drive(OnnxModel(model, threads=1), "office", duration_s=4.0, seed=1)
+    assert result["world"] == "office" and result["place_hz"] == 2.0 and result["dwell_s"] == 10.0
+    # 2 Hz over 4 s; the drive starts in an office-kind room and stays in it that long
+    assert result["frames"] + result["not_in_a_room"] in (8, 9)
+    assert result["counts"] == {"corridor": 0, "office": result["frames"]}
+    per_frame = result["per_frame"]
+    assert per_frame["frames"] == result["frames"]
+    for r in (result, per_frame):
+        assert 0.0 <= r["accuracy"] <= 1.0
+        assert sum(map(sum, r["confusion"]["rows_true_cols_predicted"])) == result["frames"]

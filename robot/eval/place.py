@@ -4,12 +4,16 @@ Runs the ONNX model through onnxruntime (what the robot runs) on the ``test`` sp
 rendered dataset (held-out worlds, lighting randomised; the figures are also given per light
 level bin when the frames record it), or on a folder of real images with one folder per class:
 the part ``robot train`` held out when the model was trained on that same folder (same hash,
-the card's seed and fraction), otherwise every image.
+the card's seed and fraction), otherwise every image. With ``--world NAME`` it scores the
+frames of a simulated drive instead (:func:`evaluate_drive`): each alone, and through the
+firmware's room filter.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import math
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +61,78 @@ def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...]) -> dict[
     return score(predicted, part.labels, tuple(classes), part.lighting)
 
 
+def drive_frames(world: str, *, duration_s: float, seed: int, hz: float) -> tuple[Any, list[tuple[float, np.ndarray, str | None]]]:
+    """Drive ``world`` as ``robot sim`` does and keep a frame every ``1 / hz`` s of frame time
+    until the robot reaches the goal: (the world spec, [(t, RGB image, true room or None)])."""
+    from robot.sim import SimOptions, run_sim
+
+    kept: list[tuple[float, np.ndarray, str | None]] = []
+    state = {"next": 0.0, "done": False}
+
+    def on_frame(frame: Any, sim_world: Any) -> None:
+        if state["done"] or frame.t + 1e-9 < state["next"]:
+            return
+        truth = sim_world.truth()
+        goal = sim_world.spec.goal
+        if math.hypot(truth.x - goal.at[0], truth.y - goal.at[1]) <= goal.radius_m:
+            state["done"] = True
+            return
+        state["next"] = frame.t + 1.0 / hz
+        kept.append((frame.t, np.ascontiguousarray(frame.bgr[:, :, ::-1]), truth.room))
+
+    run = run_sim(SimOptions(world=world, duration_s=duration_s, seed=seed, progress=False, plots=False),
+                  stream=io.StringIO(), on_frame=on_frame)
+    return run.spec, kept
+
+
+def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int) -> dict[str, Any]:
+    """The room estimate along a simulated drive: each frame alone (``per_frame``) and through
+    the firmware's :class:`~robot.perception.place.RoomFilter` (the top-level figures: what the
+    status's ``room`` says), at the firmware's ``[loop] place_hz`` and ``[models] place_dwell_s``."""
+    from robot.config import LoopConfig, ModelsConfig
+    from robot.perception.place import PlaceClassifier, PlaceEstimate, RoomFilter
+
+    classifier = PlaceClassifier(model)
+    hz, dwell_s = LoopConfig().place_hz, ModelsConfig().place_dwell_s
+    spec, frames = drive_frames(world, duration_s=duration_s, seed=seed, hz=hz)
+    by_room = str(model.card.dataset.get("classes_from", "place")) == "room"
+    kinds = {r.name: r.kind for r in spec.rooms}
+
+    def label(room: str | None) -> str | None:
+        if room is None:
+            return None
+        return f"{spec.name}/{room}" if by_room else kinds.get(room)
+
+    index = {c: i for i, c in enumerate(classifier.classes)}
+    unknown = sorted({str(label(r)) for _t, _img, r in frames if label(r) is not None and label(r) not in index})
+    if unknown:
+        raise UsageError(f"{model.path}: the drive on {world!r} passes {unknown}, which are not among its classes "
+                         f"{list(classifier.classes)}")
+    room_filter = RoomFilter(classifier.classes, dwell_s)
+    truth, raw, filtered = [], [], []
+    outside = 0
+    for t, rgb, room in frames:
+        p = classifier.probabilities([rgb])[0]
+        estimate = room_filter.update(PlaceEstimate(t, "", 0.0, tuple(float(v) for v in p)))
+        name = label(room)
+        if name is None:  # in a doorway, between two rooms: not scored
+            outside += 1
+            continue
+        truth.append(index[name])
+        raw.append(int(np.argmax(p)))
+        filtered.append(index[estimate.place])
+    if not truth:
+        raise UsageError(f"--world {world}: the drive gave no frame inside a room before the goal")
+    t_, r_, f_ = (np.asarray(v, np.int64) for v in (truth, raw, filtered))
+    none: list[str | None] = [None] * len(truth)
+    return {
+        "world": spec.name, "seed": seed, "duration_s": duration_s, "place_hz": hz, "dwell_s": dwell_s,
+        "not_in_a_room": outside,
+        **score(f_, t_, classifier.classes, none),
+        "per_frame": score(r_, t_, classifier.classes, none),
+    }
+
+
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.folders import is_rendered_dataset, open_class_folder, scored_selection
     from robot.learn.place import folder_part, rendered_split
@@ -64,6 +140,9 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     path = Path(args.model) if args.model else MODELS_DIR / "place.onnx"
     model = OnnxModel(path, threads=1)
     card = model.card
+    if getattr(args, "world", None):
+        return {"model": str(path), "data": f"drive on {args.world}", "split": f"seed {args.seed}",
+                **evaluate_drive(model, args.world, duration_s=args.duration, seed=args.seed)}
     data = args.data if args.data is not None else Path(card.dataset.get("path", ""))
     if args.data is None and not data.is_dir():
         raise UsageError(f"`robot eval place` needs --data DIR (the card's dataset {str(data)!r} is not here)")
@@ -87,8 +166,13 @@ def format_result(result: dict[str, Any]) -> str:
         f"  accuracy  {result['accuracy']:.4f}",
         "  per room (paper 000 Table I):",
     ]
+    width = max([16, *map(len, result["per_class"])])
     for name, value in result["per_class"].items():
-        lines.append(f"    {name:<16} {value:.4f}  ({result['counts'][name]} frames)")
+        lines.append(f"    {name:<{width}} {value:.4f}  ({result['counts'][name]} frames)")
     for name, row in result.get("per_lighting", {}).items():
         lines.append(f"  lighting {name:<8} {row['accuracy']:.4f}  ({row['frames']} frames)")
+    if "per_frame" in result:
+        lines[1] += f"  filtered (dwell {result['dwell_s']} s, {result['place_hz']} Hz)"
+        lines.append(f"  each frame alone: accuracy {result['per_frame']['accuracy']:.4f}; "
+                     + ", ".join(f"{k} {v:.4f}" for k, v in result["per_frame"]["per_class"].items()))
     return "\n".join(lines)

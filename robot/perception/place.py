@@ -10,6 +10,7 @@ use the same function, so what was trained is what runs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,13 +50,63 @@ def shrink(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 @dataclass(frozen=True, slots=True)
 class PlaceEstimate:
-    """The place class of the frame taken at ``t``: the most probable one and its probability."""
+    """The place class at ``t`` (the time of the frame it is from): the most probable one and
+    its probability. From :meth:`PlaceClassifier.classify` the frame's alone; from
+    :meth:`RoomFilter.update` the filtered belief, with the frame's own in ``frame_probabilities``."""
 
     t: float
     place: str
     probability: float
     #: every class's probability, in the card's class order
     probabilities: tuple[float, ...]
+    #: the classifier's probabilities for this frame alone (filtered estimates only)
+    frame_probabilities: tuple[float, ...] = ()
+
+
+class RoomFilter:
+    """A discrete Bayes filter (the forward pass of a hidden Markov model) over the place
+    classes, fed one :class:`PlaceEstimate` of a single frame at a time.
+
+    The robot stays in a room for a while: between two estimates ``dt`` apart, with probability
+    ``1 - exp(-dt / dwell_s)`` its room is drawn afresh (every class alike, its own included),
+    otherwise it is where it was. The prediction mixes the belief with the flat one that way,
+    then each frame's probabilities (floored at ``floor``, so one confident wrong frame cannot
+    zero a class) multiply it in. A long gap (frames stopped, the
+    task late) therefore forgets on its own: after a few ``dwell_s`` the belief is flat again and
+    the next frame decides. ``dwell_s = 0`` passes the frames through unfiltered.
+    """
+
+    def __init__(self, classes: tuple[str, ...], dwell_s: float, floor: float = 1e-3) -> None:
+        if len(classes) < 2:
+            raise ValueError(f"RoomFilter: needs at least two classes; got {list(classes)}")
+        if not dwell_s >= 0:
+            raise ValueError(f"RoomFilter: dwell_s must be >= 0 s; got {dwell_s!r}")
+        self.classes = tuple(classes)
+        self.dwell_s = float(dwell_s)
+        self.floor = float(floor)
+        self._belief: np.ndarray | None = None
+        self._t = 0.0
+
+    def reset(self) -> None:
+        self._belief = None
+
+    def update(self, estimate: PlaceEstimate) -> PlaceEstimate:
+        p = np.maximum(np.asarray(estimate.probabilities, np.float64), self.floor)
+        if p.shape != (len(self.classes),):
+            raise ValueError(f"RoomFilter: expected {len(self.classes)} probabilities; got {p.shape}")
+        p /= p.sum()
+        belief = self._belief
+        if belief is None or self.dwell_s == 0:
+            belief = p
+        else:
+            leave = 1.0 - math.exp(-max(estimate.t - self._t, 0.0) / self.dwell_s)
+            predicted = belief * (1.0 - leave) + leave / len(self.classes)
+            belief = predicted * p
+            belief /= belief.sum()
+        self._belief, self._t = belief, estimate.t
+        best = int(np.argmax(belief))
+        return PlaceEstimate(estimate.t, self.classes[best], float(belief[best]), tuple(float(v) for v in belief),
+                             frame_probabilities=tuple(estimate.probabilities))
 
 
 class PlaceClassifier:
