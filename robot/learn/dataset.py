@@ -39,9 +39,9 @@ RECORD_KEYS: tuple[str, ...] = ("frame", "t", "world", "room", "place", "pose", 
 #: held out by default: never trained on (test) and used for model selection (val); every
 #: room kind appears in the training worlds and in the test worlds
 DEFAULT_TEST_WORLDS: tuple[str, ...] = ("office_c", "atrium")
+DEFAULT_VAL_WORLDS: tuple[str, ...] = ("lab_b",)
 #: ``robot dataset --looks``: rooms drawn from their kinds' palettes per episode, or the world file's looks
 LOOKS: tuple[str, ...] = ("kind", "fixed")
-DEFAULT_VAL_WORLDS: tuple[str, ...] = ("lab_b",)
 
 
 # ---------------------------------------------------------------------------------------
