@@ -21,6 +21,7 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.inference import MODELS_DIR, OnnxModel
+from robot.state import Frame
 
 
 def score(predicted: np.ndarray, truth: np.ndarray, classes: tuple[str, ...], lighting: list[str | None]) -> dict[str, Any]:
@@ -61,15 +62,15 @@ def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...]) -> dict[
     return score(predicted, part.labels, tuple(classes), part.lighting)
 
 
-def drive_frames(world: str, *, duration_s: float, seed: int, hz: float) -> tuple[Any, list[tuple[float, np.ndarray, str | None]]]:
-    """Drive ``world`` as ``robot sim`` does and keep a frame every ``1 / hz`` s of frame time
-    until the robot reaches the goal: (the world spec, [(t, RGB image, true room or None)])."""
+def drive_frames(world: str, *, duration_s: float, seed: int, hz: float) -> tuple[Any, list[tuple[Frame, str | None]]]:
+    """Drive ``world`` as ``robot sim`` does and keep a camera frame every ``1 / hz`` s of frame
+    time until the robot reaches the goal: (the world spec, [(frame, true room or None)])."""
     from robot.sim import SimOptions, run_sim
 
-    kept: list[tuple[float, np.ndarray, str | None]] = []
+    kept: list[tuple[Frame, str | None]] = []
     state = {"next": 0.0, "done": False}
 
-    def on_frame(frame: Any, sim_world: Any) -> None:
+    def on_frame(frame: Frame, sim_world: Any) -> None:
         if state["done"] or frame.t + 1e-9 < state["next"]:
             return
         truth = sim_world.truth()
@@ -78,7 +79,7 @@ def drive_frames(world: str, *, duration_s: float, seed: int, hz: float) -> tupl
             state["done"] = True
             return
         state["next"] = frame.t + 1.0 / hz
-        kept.append((frame.t, np.ascontiguousarray(frame.bgr[:, :, ::-1]), truth.room))
+        kept.append((frame, truth.room))  # each delivery is a new Frame: keeping it is safe
 
     run = run_sim(SimOptions(world=world, duration_s=duration_s, seed=seed, progress=False, plots=False),
                   stream=io.StringIO(), on_frame=on_frame)
@@ -86,40 +87,35 @@ def drive_frames(world: str, *, duration_s: float, seed: int, hz: float) -> tupl
 
 
 def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int) -> dict[str, Any]:
-    """The room estimate along a simulated drive: each frame alone (``per_frame``) and through
-    the firmware's :class:`~robot.perception.place.RoomFilter` (the top-level figures: what the
-    status's ``room`` says), at the firmware's ``[loop] place_hz`` and ``[models] place_dwell_s``."""
+    """The room estimate along a simulated drive, made as the firmware's place task makes it
+    (:meth:`~robot.perception.place.PlaceClassifier.classify`, then the
+    :class:`~robot.perception.place.RoomFilter`) at its ``[loop] place_hz`` and ``[models]
+    place_dwell_s``: the top-level figures are the filtered estimate (what the status's ``room``
+    says), ``per_frame`` each frame alone."""
     from robot.config import LoopConfig, ModelsConfig
-    from robot.perception.place import PlaceClassifier, PlaceEstimate, RoomFilter
+    from robot.perception.place import PlaceClassifier, RoomFilter
 
     classifier = PlaceClassifier(model)
     hz, dwell_s = LoopConfig().place_hz, ModelsConfig().place_dwell_s
     spec, frames = drive_frames(world, duration_s=duration_s, seed=seed, hz=hz)
     by_room = str(model.card.dataset.get("classes_from", "place")) == "room"
     kinds = {r.name: r.kind for r in spec.rooms}
-
-    def label(room: str | None) -> str | None:
-        if room is None:
-            return None
-        return f"{spec.name}/{room}" if by_room else kinds.get(room)
-
+    # the class each frame should get: its room (world/room) or the room's kind; None in a doorway
+    labels = [None if room is None else f"{spec.name}/{room}" if by_room else kinds.get(room) for _frame, room in frames]
     index = {c: i for i, c in enumerate(classifier.classes)}
-    unknown = sorted({str(label(r)) for _t, _img, r in frames if label(r) is not None and label(r) not in index})
+    unknown = sorted({name for name in labels if name is not None and name not in index})
     if unknown:
         raise UsageError(f"{model.path}: the drive on {world!r} passes {unknown}, which are not among its classes "
                          f"{list(classifier.classes)}")
     room_filter = RoomFilter(classifier.classes, dwell_s)
     truth, raw, filtered = [], [], []
-    outside = 0
-    for t, rgb, room in frames:
-        p = classifier.probabilities([rgb])[0]
-        estimate = room_filter.update(PlaceEstimate(t, "", 0.0, tuple(float(v) for v in p)))
-        name = label(room)
-        if name is None:  # in a doorway, between two rooms: not scored
-            outside += 1
+    for (frame, _room), name in zip(frames, labels, strict=True):
+        alone = classifier.classify(frame)
+        estimate = room_filter.update(alone)
+        if name is None:  # between two rooms: not scored
             continue
         truth.append(index[name])
-        raw.append(int(np.argmax(p)))
+        raw.append(index[alone.place])
         filtered.append(index[estimate.place])
     if not truth:
         raise UsageError(f"--world {world}: the drive gave no frame inside a room before the goal")
@@ -127,7 +123,7 @@ def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int
     none: list[str | None] = [None] * len(truth)
     return {
         "world": spec.name, "seed": seed, "duration_s": duration_s, "place_hz": hz, "dwell_s": dwell_s,
-        "not_in_a_room": outside,
+        "not_in_a_room": len(frames) - len(truth),
         **score(f_, t_, classifier.classes, none),
         "per_frame": score(r_, t_, classifier.classes, none),
     }

@@ -71,9 +71,8 @@ class RoomFilter:
     ``1 - exp(-dt / dwell_s)`` its room is drawn afresh (every class alike, its own included),
     otherwise it is where it was. The prediction mixes the belief with the flat one that way,
     then each frame's probabilities (floored at ``floor``, so one confident wrong frame cannot
-    zero a class) multiply it in. A long gap (frames stopped, the
-    task late) therefore forgets on its own: after a few ``dwell_s`` the belief is flat again and
-    the next frame decides. ``dwell_s = 0`` passes the frames through unfiltered.
+    zero a class) multiply it in. A long gap (frames stopped, the task late) therefore forgets
+    on its own: after a few ``dwell_s`` the belief is flat again and the next frame decides. ``dwell_s = 0`` passes the frames through unfiltered.
     """
 
     def __init__(self, classes: tuple[str, ...], dwell_s: float, floor: float = 1e-3) -> None:
@@ -86,9 +85,6 @@ class RoomFilter:
         self.floor = float(floor)
         self._belief: np.ndarray | None = None
         self._t = 0.0
-
-    def reset(self) -> None:
-        self._belief = None
 
     def update(self, estimate: PlaceEstimate) -> PlaceEstimate:
         p = np.maximum(np.asarray(estimate.probabilities, np.float64), self.floor)
