@@ -32,13 +32,13 @@ from robot.perception.motion import Odometry
 from robot.perception.obstacles import ObstacleDetector
 from robot.perception.path import ColourPathFollower, frame_is_dark
 from robot.perception.ranging import fuse_range
+from robot.perception.segment import APPEARANCE_CUE, Segmentation, Segmenter, SegmentPathFollower
 from robot.record import NullRecorder, Recorder
 from robot.safety import Safety, TaskHealth
 from robot.state import Board, Command, SafetyVerdict
 
 if TYPE_CHECKING:
     from robot.perception.place import PlaceClassifier, RoomFilter
-    from robot.perception.segment import Segmentation, Segmenter
     from robot.state import Frame
 
 log = logging.getLogger(__name__)
@@ -70,7 +70,6 @@ def path_follower(cfg: Config, ground: GroundPlane) -> ColourPathFollower:
     kwargs = {"lookahead_m": cfg.control.lookahead_m, "black_luma": cfg.safety.black_frame_luma}
     if cfg.models.path_follower == "segment":
         from robot.inference import OnnxModel, model_path
-        from robot.perception.segment import SegmentPathFollower
 
         model = OnnxModel(model_path(cfg, "segment"), threads=cfg.models.threads)
         return SegmentPathFollower(cfg.path, ground, model, **kwargs)
@@ -81,14 +80,11 @@ def segmenter(cfg: Config, follower: ColourPathFollower) -> tuple[Segmenter | No
     """The segmentation network shared by the path follower and the obstacle detector, and
     the index of its obstacle class when ``[detect] appearance = "segment"`` (a model without
     one stops start-up naming the file and its classes)."""
-    from robot.perception.segment import APPEARANCE_CUE, SegmentPathFollower
-
     net = follower.segmenter if isinstance(follower, SegmentPathFollower) else None
     if cfg.detect.appearance != "segment":
         return net, None
     if net is None:
         from robot.inference import OnnxModel, model_path
-        from robot.perception.segment import Segmenter
 
         net = Segmenter(OnnxModel(model_path(cfg, "segment"), threads=cfg.models.threads))
     return net, net.require_obstacle_class(APPEARANCE_CUE)
@@ -216,9 +212,9 @@ class Firmware:
             return
         self._last_path_seq = frame.seq
         follower = self.follower
-        if self.segmenter is not None and hasattr(follower, "estimate_segmented") and not frame_is_dark(
-            frame, self.cfg.safety.black_frame_luma
-        ):
+        # the U-Net's frame is shared with the detect task; a dark frame is not worth a run
+        # (the follower reports it as frame_ok=False without looking at a mask)
+        if isinstance(follower, SegmentPathFollower) and not frame_is_dark(frame, follower.black_luma):
             segmentation = await self._segmentation(frame)
             estimate = await self.runtime.compute("path", follower.estimate_segmented, frame, segmentation)
         else:
