@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--method", action="append", default=None, help="only these methods (repeatable)")
     ev.add_argument("--duration", type=_positive_float("--duration"), default=40.0, help="sim seconds per drive (--world)")
     ev.add_argument("--seed", type=int, default=0, help="seed of the simulated drive (--world)")
+    ev.add_argument("--config", type=Path, action="append", default=None, metavar="FILE",
+                    help="place --world: config TOML over the defaults for the drive, [loop] place_hz and "
+                         "[models] place_dwell_s (repeatable, layered)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--data", type=Path, default=None, help="models: the dataset (its test split is scored)")
     ev.add_argument("--model", type=Path, default=None, help="models: the ONNX file (default models/STAGE.onnx)")
@@ -160,6 +163,9 @@ def format_table(summary: dict) -> str:  # type: ignore[type-arg]
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.config and not (args.stage == "place" and args.world):
+        raise UsageError(f"`--config` applies to `robot eval place --world NAME` only; got it for `robot eval {args.stage}`"
+                         + ("" if args.world else " without --world"))
     if args.stage in EVAL_MODELS:
         import importlib
 

@@ -427,3 +427,28 @@ def test_eval_on_a_drive_scores_the_frames_against_the_simulators_room(trained: 
     for r in (result, per_frame):
         assert 0.0 <= r["accuracy"] <= 1.0
         assert sum(map(sum, r["confusion"]["rows_true_cols_predicted"])) == result["frames"]
+
+
+def test_eval_on_a_drive_takes_the_rate_and_dwell_from_config(trained: tuple[Path, Path, dict], tmp_path: Path) -> None:
+    """``--config`` sets the drive's ``place_hz`` and ``place_dwell_s``; with the filter off
+    the filtered figures are the frames' own."""
+    from robot.eval.place import evaluate_drive
+
+    _, model, _ = trained
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("[loop]\nplace_hz = 4.0\n[models]\nplace_dwell_s = 0.0\n")
+    result = evaluate_drive(OnnxModel(model, threads=1), "office", duration_s=4.0, seed=1, config=[cfg])
+    assert result["place_hz"] == 4.0 and result["dwell_s"] == 0.0
+    assert result["frames"] + result["not_in_a_room"] in (16, 17)
+    assert result["confusion"] == result["per_frame"]["confusion"]
+
+
+def test_eval_config_is_refused_where_it_does_nothing(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from robot.cli import main
+
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text("")
+    assert main(["eval", "classifier", "--config", str(cfg)]) == 2
+    assert "`--config` applies to `robot eval place --world NAME` only" in capsys.readouterr().err
+    assert main(["eval", "place", "--config", str(cfg)]) == 2
+    assert "without --world" in capsys.readouterr().err

@@ -62,7 +62,8 @@ def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...]) -> dict[
     return score(predicted, part.labels, tuple(classes), part.lighting)
 
 
-def drive_frames(world: str, *, duration_s: float, seed: int, hz: float) -> tuple[Any, list[tuple[Frame, str | None]]]:
+def drive_frames(world: str, *, duration_s: float, seed: int, hz: float,
+                 config: list[Path] | None = None) -> tuple[Any, list[tuple[Frame, str | None]]]:
     """Drive ``world`` as ``robot sim`` does and keep a camera frame every ``1 / hz`` s of frame
     time until the robot reaches the goal: (the world spec, [(frame, true room or None)])."""
     from robot.sim import SimOptions, run_sim
@@ -81,23 +82,26 @@ def drive_frames(world: str, *, duration_s: float, seed: int, hz: float) -> tupl
         state["next"] = frame.t + 1.0 / hz
         kept.append((frame, truth.room))  # each delivery is a new Frame: keeping it is safe
 
-    run = run_sim(SimOptions(world=world, duration_s=duration_s, seed=seed, progress=False, plots=False),
+    run = run_sim(SimOptions(world=world, duration_s=duration_s, seed=seed, config=config, progress=False, plots=False),
                   stream=io.StringIO(), on_frame=on_frame)
     return run.spec, kept
 
 
-def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int) -> dict[str, Any]:
+def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int,
+                   config: list[Path] | None = None) -> dict[str, Any]:
     """The room estimate along a simulated drive, made as the firmware's place task makes it
     (:meth:`~robot.perception.place.PlaceClassifier.classify`, then the
     :class:`~robot.perception.place.RoomFilter`) at its ``[loop] place_hz`` and ``[models]
-    place_dwell_s``: the top-level figures are the filtered estimate (what the status's ``room``
-    says), ``per_frame`` each frame alone."""
-    from robot.config import LoopConfig, ModelsConfig
+    place_dwell_s`` (of ``config``, files layered over the defaults, which the drive also runs
+    with): the top-level figures are the filtered estimate (what the status's ``room`` says),
+    ``per_frame`` each frame alone."""
+    from robot.config import load_config
     from robot.perception.place import PlaceClassifier, RoomFilter
 
     classifier = PlaceClassifier(model)
-    hz, dwell_s = LoopConfig().place_hz, ModelsConfig().place_dwell_s
-    spec, frames = drive_frames(world, duration_s=duration_s, seed=seed, hz=hz)
+    cfg = load_config(config)
+    hz, dwell_s = cfg.loop.place_hz, cfg.models.place_dwell_s
+    spec, frames = drive_frames(world, duration_s=duration_s, seed=seed, hz=hz, config=config)
     by_room = str(model.card.dataset.get("classes_from", "place")) == "room"
     kinds = {r.name: r.kind for r in spec.rooms}
     # the class each frame should get: its room (world/room) or the room's kind; None in a doorway
@@ -138,7 +142,8 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     card = model.card
     if getattr(args, "world", None):
         return {"model": str(path), "data": f"drive on {args.world}", "split": f"seed {args.seed}",
-                **evaluate_drive(model, args.world, duration_s=args.duration, seed=args.seed)}
+                **evaluate_drive(model, args.world, duration_s=args.duration, seed=args.seed,
+                                 config=getattr(args, "config", None))}
     data = args.data if args.data is not None else Path(card.dataset.get("path", ""))
     if args.data is None and not data.is_dir():
         raise UsageError(f"`robot eval place` needs --data DIR (the card's dataset {str(data)!r} is not here)")
