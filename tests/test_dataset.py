@@ -413,3 +413,26 @@ def test_command_writes_a_dataset(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     first = ds.meta["hash"]
     assert _main([*argv, "--overwrite"], monkeypatch) == 0
     assert open_dataset(out).meta["hash"] == first
+
+
+def test_an_obstacle_drawn_in_parts_is_one_object() -> None:
+    """Chairs (legs, seat, backrest) and people (legs, body, head) are several geoms: each
+    frame has one record per obstacle, its box and pixel count over all of its parts."""
+    spec = load_world("atrium")
+    multi = 0
+    with EpisodeRenderer(spec, RobotBody(), 3, augment_fraction=0.0) as ep:
+        for _ in range(40):
+            frame = ep.render()
+            names = [ob["name"] for ob in frame.record["objects"]]
+            assert len(names) == len(set(names)), names
+            for cls in ("chair", "person"):
+                mine = [ob for ob in frame.record["objects"] if ob["class"] == cls]
+                if len(mine) != 1:
+                    continue
+                (ob,) = mine
+                x0, y0, x1, y1 = ob["bbox"]
+                # the only object of its class: every pixel of that class is its own
+                assert ob["pixels"] == int((frame.labels == LABELS[cls]).sum())
+                assert (frame.labels[y0:y1, x0:x1] == LABELS[cls]).sum() == ob["pixels"]
+                multi += 1
+    assert multi >= 3

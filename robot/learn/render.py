@@ -428,18 +428,24 @@ def frame_objects(spec: WorldSpec, geom_ids: np.ndarray, obstacle_geoms: dict[in
                   pose: tuple[float, float, float], cam: Camera) -> tuple[list[dict[str, Any]], np.ndarray]:
     """The object records of a frame and its instance image (0 none, k the k-th record).
 
+    One record per obstacle, whatever number of geoms draws it (a chair's legs, seat and
+    backrest, a person's legs, body and head are one object: what a detector should box).
     ``bbox`` is the visible part [x0, y0, x1, y1] in continuous coordinates; ``floor_m`` is
     where the plan-view ray of the box's bottom-centre enters the obstacle's footprint (the
     floor point a box's bottom-centre looks at), ``contact_px`` its image point.
     """
     instances = np.zeros(geom_ids.shape, dtype=np.uint8)
     records: list[dict[str, Any]] = []
-    present = np.unique(geom_ids)
-    for gid in present.tolist():
+    parts: dict[str, list[int]] = {}
+    by_name: dict[str, Obstacle] = {}
+    for gid in np.unique(geom_ids).tolist():
         ob = obstacle_geoms.get(int(gid))
-        if ob is None or ob.cls not in OBSTACLE_CLASSES:
-            continue
-        mask = geom_ids == gid
+        if ob is not None and ob.cls in OBSTACLE_CLASSES:
+            parts.setdefault(ob.name, []).append(int(gid))
+            by_name[ob.name] = ob
+    for name, gids in parts.items():
+        ob = by_name[name]
+        mask = np.isin(geom_ids, gids)
         count = int(mask.sum())
         if count < MIN_OBJECT_PIXELS or len(records) >= 254:
             continue
