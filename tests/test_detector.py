@@ -198,3 +198,25 @@ def test_bad_data_and_wrong_models_are_refused_by_name(tmp_path: Path) -> None:
         evaluate(argparse.Namespace(data=None, model=None, json=False))
     with pytest.raises(ModelError, match="model file not found"):
         Detector.load(tmp_path / "none.onnx")
+
+
+def test_size_sets_the_input_and_the_grid(tmp_path: Path) -> None:
+    """``--size``: the network, its cells and the card follow it; the runtime reads the size
+    from the card and scales the boxes back to the frame."""
+    from robot.learn.detector import STRIDE, parse_size, train
+    from robot.perception.detector import Detector
+
+    data = write_dataset(tmp_path / "d", frames=2)
+    out = tmp_path / "small.onnx"
+    train(train_args(data, out, size="128x96", epochs=1))
+    card = read_card(out)
+    assert card.inputs[0].shape == ("batch", 3, 96, 128) and card.preprocess["size"] == [128, 96]
+    assert card.outputs[0].shape == ("batch", (128 // STRIDE) * (96 // STRIDE), 4)
+    detector = Detector.load(out)
+    assert detector.size == (128, 96)
+    frame = cv2.imread(str(next((data / "test").glob("*/rgb/000000.png"))))
+    boxes, _classes, _scores = detector.detect_arrays(frame, score_threshold=0.0)
+    assert len(boxes) and boxes[:, 2].max() > 128  # in frame pixels, not the input's
+    for bad in ("200x150", "32x32", "big"):
+        with pytest.raises(UsageError, match="`--size`"):
+            parse_size(bad)

@@ -1,7 +1,7 @@
 """``robot train detector``: a compact one-stage obstacle detector for the Pi.
 
 In the spirit of paper 002's GhostNet-YOLOv5s, scaled down to the Pi 4's budget: the input
-is the camera frame resized to 192 x 144 (RGB, [0, 1]); a GhostNet backbone (a stride-2 stem,
+is the camera frame resized to 192 x 144 by default (``--size``; RGB, [0, 1]); a GhostNet backbone (a stride-2 stem,
 five Ghost bottlenecks with depthwise stride-2 convolutions and squeeze-excitation) reaches
 stride 16, a global-context term is added there, and a one-step FPN brings it back to
 stride 8, where one anchor-free head (FCOS-style) predicts per cell the class logits, the
@@ -32,7 +32,7 @@ import numpy as np
 from robot.errors import UsageError
 from robot.perception.detector import IOU_THRESHOLD, SCORE_THRESHOLD, preprocess
 
-#: the network's input (width, height)
+#: the network's input (width, height) unless ``--size`` says otherwise
 INPUT_SIZE = (192, 144)
 STRIDE = 8
 #: an object box with a side below this (camera pixels) is neither taught nor scored (an
@@ -42,6 +42,17 @@ CENTRE_RADIUS = 1.5
 
 
 # -- data ---------------------------------------------------------------------------------------
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``--size WxH``: multiples of 16 (the backbone's deepest stride) in [64, 640]."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"`--size`: expected WxH, e.g. 192x144; got {text!r}") from None
+    if not (64 <= w <= 640 and 64 <= h <= 640 and w % 16 == 0 and h % 16 == 0):
+        raise UsageError(f"`--size`: width and height must be multiples of 16 in [64, 640]; got {text!r}")
+    return w, h
 
 
 def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -59,8 +70,9 @@ def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple
     return (np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(cls, np.int64), np.asarray(ignore, bool))
 
 
-def load_split(data: Path, split: str, classes: list[str], limit: int | None = None) -> dict[str, Any]:
-    """Every frame of ``split`` as preprocessed uint8 images (N, H, W, 3 RGB at INPUT_SIZE) with
+def load_split(data: Path, split: str, classes: list[str], limit: int | None = None,
+               size: tuple[int, int] = INPUT_SIZE) -> dict[str, Any]:
+    """Every frame of ``split`` as preprocessed uint8 images (N, H, W, 3 RGB at ``size``) with
     its boxes scaled to the input."""
     from robot.learn.dataset import open_dataset
 
@@ -71,8 +83,8 @@ def load_split(data: Path, split: str, classes: list[str], limit: int | None = N
         if bgr is None:
             raise UsageError(f"{path}: cannot read the frame's image")
         b, c, ig = gt_objects(rec.raw, classes, str(rec.episode / "index.jsonl"))
-        scale = np.array([INPUT_SIZE[0] / bgr.shape[1], INPUT_SIZE[1] / bgr.shape[0]] * 2, np.float32)
-        tensor = preprocess(bgr, INPUT_SIZE)[0]
+        scale = np.array([size[0] / bgr.shape[1], size[1] / bgr.shape[0]] * 2, np.float32)
+        tensor = preprocess(bgr, size)[0]
         images.append(np.round(tensor.transpose(1, 2, 0) * 255).astype(np.uint8))
         boxes.append(b * scale)
         cls.append(c)
@@ -80,14 +92,14 @@ def load_split(data: Path, split: str, classes: list[str], limit: int | None = N
         paths.append(path)
         if limit is not None and len(images) >= limit:
             break
-    return {"images": np.stack(images) if images else np.zeros((0, INPUT_SIZE[1], INPUT_SIZE[0], 3), np.uint8),
+    return {"images": np.stack(images) if images else np.zeros((0, size[1], size[0], 3), np.uint8),
             "boxes": boxes, "classes": cls, "ignore": ignore, "paths": paths}
 
 
 # -- the network --------------------------------------------------------------------------------
 
 
-def build_detector(num_classes: int) -> Any:
+def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE) -> Any:
     import torch
     from torch import nn
     from torch.nn import functional as F
@@ -156,7 +168,7 @@ def build_detector(num_classes: int) -> Any:
             self.reg = nn.Conv2d(64, 4, 1)
             self.ctr = nn.Conv2d(64, 1, 1)
             nn.init.constant_(self.cls.bias, -math.log(99.0))  # prior 0.01 (focal loss)
-            w, h = INPUT_SIZE[0] // STRIDE, INPUT_SIZE[1] // STRIDE
+            w, h = size[0] // STRIDE, size[1] // STRIDE
             ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
             centres = torch.stack([xs, ys], -1).reshape(-1, 2).float() * STRIDE + STRIDE / 2
             self.register_buffer("centres", centres)
@@ -182,8 +194,10 @@ def build_detector(num_classes: int) -> Any:
     return GhostDetector()
 
 
-def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per cell the index of the box it learns (-1: background) and its class (-1)."""
+def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
+           size: tuple[int, int] = INPUT_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell (``centres`` of the ``size`` input's grid) the index of the box it learns (-1:
+    background) and its class (-1)."""
     n = len(centres)
     if not len(boxes):
         return np.full(n, -1), np.full(n, -1)
@@ -194,9 +208,9 @@ def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray) -> tuple
     near = (np.abs(cx - bx) < r) & (np.abs(cy - by) < r)
     positive = inside & near
     # the cell holding the box's centre always learns it (tiny boxes)
-    w = INPUT_SIZE[0] // STRIDE
+    w = size[0] // STRIDE
     col = np.clip((bx // STRIDE).astype(int), 0, w - 1)
-    row = np.clip((by // STRIDE).astype(int), 0, INPUT_SIZE[1] // STRIDE - 1)
+    row = np.clip((by // STRIDE).astype(int), 0, size[1] // STRIDE - 1)
     positive[row * w + col, np.arange(len(boxes))] = True
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     cost = np.where(positive, area[None, :], np.inf)
@@ -210,10 +224,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, default=32, help="batch size (default 32)")
     parser.add_argument("--lr", type=float, default=0.003, help="AdamW peak learning rate (default 0.003)")
     parser.add_argument("--limit", type=int, default=None, help="use at most this many frames per split (quick runs)")
+    parser.add_argument("--size", default=f"{INPUT_SIZE[0]}x{INPUT_SIZE[1]}",
+                        help=f"network input WxH, multiples of 16 (default {INPUT_SIZE[0]}x{INPUT_SIZE[1]})")
 
 
 def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], classes: list[np.ndarray],
-                   ignore: list[np.ndarray], flips: np.ndarray, num_classes: int) -> tuple[Any, Any, Any]:
+                   ignore: list[np.ndarray], flips: np.ndarray, num_classes: int,
+                   size: tuple[int, int] = INPUT_SIZE) -> tuple[Any, Any, Any]:
     """Class targets (B, A, C), box targets (B, A, 4) and the positive mask (B, A)."""
     cls_t = np.zeros((len(boxes), len(centres), num_classes), np.float32)
     box_t = np.zeros((len(boxes), len(centres), 4), np.float32)
@@ -221,8 +238,8 @@ def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], cla
     for i, (b, c, ig) in enumerate(zip(boxes, classes, ignore, strict=True)):
         b, c = b[~ig], c[~ig]
         if flips[i]:
-            b = np.column_stack([INPUT_SIZE[0] - b[:, 2], b[:, 1], INPUT_SIZE[0] - b[:, 0], b[:, 3]])
-        index, label = assign(centres, b, c)
+            b = np.column_stack([size[0] - b[:, 2], b[:, 1], size[0] - b[:, 0], b[:, 3]])
+        index, label = assign(centres, b, c, size)
         mask = index >= 0
         pos[i] = mask
         cls_t[i, mask, label[mask]] = 1.0
@@ -273,18 +290,19 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     for flag, value in (("--epochs", args.epochs), ("--batch", args.batch)):
         if value < 1:
             raise UsageError(f"{flag} must be at least 1; got {value}")
+    size = parse_size(getattr(args, "size", None) or f"{INPUT_SIZE[0]}x{INPUT_SIZE[1]}")
     from robot.learn.dataset import index_hash, open_dataset
 
     meta = open_dataset(args.data).meta
     classes = list(meta.get("obstacle_classes") or [])
     if not classes:
         raise UsageError(f"{args.data}/dataset.json: `obstacle_classes` must list the detector's classes; got {classes!r}")
-    train_set = load_split(args.data, "train", classes, args.limit)
-    val_set = load_split(args.data, "val", classes, args.limit)
+    train_set = load_split(args.data, "train", classes, args.limit, size)
+    val_set = load_split(args.data, "val", classes, args.limit, size)
     if len(train_set["images"]) < 2:
         raise UsageError(f"{args.data}: the train split has {len(train_set['images'])} frames; the detector needs at least 2")
     seed_everything(args.seed, args.threads)
-    model = build_detector(len(classes))
+    model = build_detector(len(classes), size)
     centres_np = model.centres.numpy()
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=5e-4)
     steps = args.epochs * math.ceil(len(train_set["images"]) / args.batch)
@@ -303,7 +321,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             x = torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float() / 255.0
             cls_t, box_t, pos = _batch_targets(
                 torch, centres_np, [train_set["boxes"][i] for i in idx], [train_set["classes"][i] for i in idx],
-                [train_set["ignore"][i] for i in idx], flips, len(classes))
+                [train_set["ignore"][i] for i in idx], flips, len(classes), size)
             cls, ltrb, ctr = model.raw(x)
             n_pos = max(1.0, float(pos.sum()))
             loss = focal_loss(torch, cls, cls_t) / n_pos
@@ -322,7 +340,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         history.append(round(total / len(order), 4))
         print(f"detector epoch {_epoch + 1}/{args.epochs}: loss {history[-1]}", file=sys.stderr, flush=True)
     model.eval()
-    example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), INPUT_SIZE).repeat(2, axis=0))
+    example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), size).repeat(2, axis=0))
     worst = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["boxes", "scores"])
 
     from robot.eval.detector import score_split
@@ -330,7 +348,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import onnx_specs
     from robot.perception.detector import Detector
 
-    preprocess_card = {"size": list(INPUT_SIZE), "channels": "rgb", "scale": 1 / 255, "mean": [0, 0, 0], "std": [1, 1, 1],
+    preprocess_card = {"size": list(size), "channels": "rgb", "scale": 1 / 255, "mean": [0, 0, 0], "std": [1, 1, 1],
                        "layout": "NCHW", "resize": "cv2.INTER_AREA from the BGR frame", "stride": STRIDE,
                        "boxes": "x0 y0 x1 y1 in input pixels", "scores": "sqrt(sigmoid(class) * sigmoid(centre-ness))",
                        "score_threshold": SCORE_THRESHOLD, "nms_iou": IOU_THRESHOLD}
