@@ -30,6 +30,18 @@ PARITY_ATOL = 1e-4
 PI4_NUMERIC_FACTOR = DEVICE_PRESETS["pi4"].numeric
 
 
+def parse_input_size(text: str, *, multiple: int, lo: int, hi: int, example: str) -> tuple[int, int]:
+    """``--size WxH`` of a network input: width and height multiples of ``multiple`` in
+    [``lo``, ``hi``]; a :class:`UsageError` naming the flag otherwise."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"`--size`: expected WxH, e.g. {example}; got {text!r}") from None
+    if not (lo <= w <= hi and lo <= h <= hi and w % multiple == 0 and h % multiple == 0):
+        raise UsageError(f"`--size`: width and height must be multiples of {multiple} in [{lo}, {hi}]; got {text!r}")
+    return w, h
+
+
 def require_torch() -> Any:
     try:
         import torch

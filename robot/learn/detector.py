@@ -46,13 +46,9 @@ CENTRE_RADIUS = 1.5
 
 def parse_size(text: str) -> tuple[int, int]:
     """``--size WxH``: multiples of 16 (the backbone's deepest stride) in [64, 640]."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"`--size`: expected WxH, e.g. 192x144; got {text!r}") from None
-    if not (64 <= w <= 640 and 64 <= h <= 640 and w % 16 == 0 and h % 16 == 0):
-        raise UsageError(f"`--size`: width and height must be multiples of 16 in [64, 640]; got {text!r}")
-    return w, h
+    from robot.learn.common import parse_input_size
+
+    return parse_input_size(text, multiple=16, lo=64, hi=640, example="192x144")
 
 
 def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

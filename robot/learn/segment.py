@@ -69,13 +69,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"`--size`: expected WxH, e.g. 128x96; got {text!r}") from None
-    if not (16 <= w <= 1024 and 16 <= h <= 1024 and w % 8 == 0 and h % 8 == 0):
-        raise UsageError(f"`--size`: width and height must be multiples of 8 in [16, 1024]; got {text!r}")
-    return w, h
+    from robot.learn.common import parse_input_size
+
+    return parse_input_size(text, multiple=8, lo=16, hi=1024, example="128x96")
 
 
 def parse_widths(text: str, size: tuple[int, int]) -> tuple[int, ...]:
