@@ -147,7 +147,7 @@ def test_assignment_gives_each_box_its_centre_cell_and_the_smaller_box_the_overl
     centres = build_detector(2).centres.numpy()
     assert len(centres) == (INPUT_SIZE[0] // STRIDE) * (INPUT_SIZE[1] // STRIDE)
     boxes = np.array([[0, 0, 100, 100], [40, 40, 60, 60], [150, 100, 153, 103]], np.float32)
-    index, label = assign(centres, boxes, np.array([0, 1, 0]))
+    index, label = assign(centres, boxes, np.array([0, 1, 0]), INPUT_SIZE)
     cell = lambda x, y: int(y // STRIDE) * (INPUT_SIZE[0] // STRIDE) + int(x // STRIDE)  # noqa: E731
     assert index[cell(50, 50)] == 1 and label[cell(50, 50)] == 1  # inside both: the smaller
     assert index[cell(151.5, 101.5)] == 2  # a box smaller than a cell still has its cell

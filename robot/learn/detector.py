@@ -191,7 +191,7 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE) -> Any:
 
 
 def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
-           size: tuple[int, int] = INPUT_SIZE) -> tuple[np.ndarray, np.ndarray]:
+           size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Per cell (``centres`` of the ``size`` input's grid) the index of the box it learns (-1:
     background) and its class (-1)."""
     n = len(centres)
@@ -226,7 +226,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], classes: list[np.ndarray],
                    ignore: list[np.ndarray], flips: np.ndarray, num_classes: int,
-                   size: tuple[int, int] = INPUT_SIZE) -> tuple[Any, Any, Any]:
+                   size: tuple[int, int]) -> tuple[Any, Any, Any]:
     """Class targets (B, A, C), box targets (B, A, 4) and the positive mask (B, A)."""
     cls_t = np.zeros((len(boxes), len(centres), num_classes), np.float32)
     box_t = np.zeros((len(boxes), len(centres), 4), np.float32)
@@ -286,7 +286,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     for flag, value in (("--epochs", args.epochs), ("--batch", args.batch)):
         if value < 1:
             raise UsageError(f"{flag} must be at least 1; got {value}")
-    size = parse_size(getattr(args, "size", None) or f"{INPUT_SIZE[0]}x{INPUT_SIZE[1]}")
+    size = parse_size(args.size)
     from robot.learn.dataset import index_hash, open_dataset
 
     meta = open_dataset(args.data).meta
