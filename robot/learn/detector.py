@@ -300,6 +300,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     seed_everything(args.seed, args.threads)
     model = build_detector(len(classes), size)
     centres_np = model.centres.numpy()
+    # NHWC halves the time of PyTorch's CPU depthwise convolutions (measured: 1.45 -> 0.74 s per
+    # batch of 32 at 256x192 on one thread); the export goes back to the default layout
+    model = model.to(memory_format=torch.channels_last)
     optimiser = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=5e-4)
     steps = args.epochs * math.ceil(len(train_set["images"]) / args.batch)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=args.lr, total_steps=steps, pct_start=0.1)
@@ -314,7 +317,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             flips = rng.random(len(idx)) < 0.5
             images = train_set["images"][idx]
             images = np.where(flips[:, None, None, None], images[:, :, ::-1], images)
-            x = torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2))).float() / 255.0
+            x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0  # NHWC in memory
             cls_t, box_t, pos = _batch_targets(
                 torch, centres_np, [train_set["boxes"][i] for i in idx], [train_set["classes"][i] for i in idx],
                 [train_set["ignore"][i] for i in idx], flips, len(classes), size)
@@ -335,7 +338,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             total += loss.item() * len(idx)
         history.append(round(total / len(order), 4))
         print(f"detector epoch {_epoch + 1}/{args.epochs}: loss {history[-1]}", file=sys.stderr, flush=True)
-    model.eval()
+    model = model.to(memory_format=torch.contiguous_format).eval()
     example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), size).repeat(2, axis=0))
     worst = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["boxes", "scores"])
 
