@@ -106,6 +106,33 @@ def test_runtime_classifier_crops_frames_like_the_trainer(trained: tuple[Path, P
     assert classifier.classify(frame, []) == ()
 
 
+def test_mirror_average_scores_a_crop_and_its_mirror_image_alike(trained: tuple[Path, Path, dict]) -> None:
+    from dataclasses import replace
+
+    from robot.learn.folders import read_rgb
+    from robot.perception.classify import ObstacleClassifier, classifier_input
+
+    data, out, _ = trained
+    model = OnnxModel(out)
+    classifier = ObstacleClassifier(model)
+    assert model.card.preprocess["mirror_average"] is True and classifier.mirror_average
+    folder = next((data / "test").glob("*-s0"))
+    record = json.loads((folder / "index.jsonl").read_text().splitlines()[0])
+    rgb = read_rgb(folder / "rgb" / f"{record['frame']}.png")
+    crops = classifier.crops(rgb, [o["bbox"] for o in record["objects"]] + [[3, 4, 40, 30]])
+    mirrored = [np.ascontiguousarray(c[:, ::-1]) for c in crops]
+    p = classifier.probabilities(crops)
+    np.testing.assert_allclose(p, classifier.probabilities(mirrored), atol=1e-6)
+    plain = model.run(classifier_input(crops, model.card.preprocess))[0]
+    flipped = model.run(classifier_input(mirrored, model.card.preprocess))[0]
+    np.testing.assert_allclose(p, (plain + flipped) / 2, atol=1e-6)
+    assert not np.allclose(plain, flipped, atol=1e-4)  # the network itself is not symmetric
+    # a card without it: one plain run
+    off = replace(model.card, preprocess={**model.card.preprocess, "mirror_average": False})
+    single = ObstacleClassifier(OnnxModel(out, card=off))
+    np.testing.assert_allclose(single.probabilities(crops), plain, atol=1e-6)
+
+
 def test_crop_box_is_square_around_the_box_and_repeats_borders() -> None:
     image = np.zeros((40, 60, 3), np.uint8)
     image[10:20, 30:50] = 255  # a 20x10 box

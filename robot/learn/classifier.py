@@ -63,6 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-pixels", type=int, default=60, help="rendered data: least visible pixels of an object (default 60)")
     p.add_argument("--min-visible", type=float, default=0.0, help="rendered data: least visible fraction of an object (default 0)")
     p.add_argument("--background", type=int, default=1, help="rendered data: background crops per frame (default 1)")
+    p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=True,
+                   help="the runtime averages each crop with its mirror image (card preprocess.mirror_average; default on)")
     p.add_argument("--holdout", type=float, default=0.2, help="class folders: held-out fraction per class (default 0.2)")
 
 
@@ -283,6 +285,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "layout": "NCHW",
         "margin": args.margin,
         "crop": "square on the box centre, side = longer box side * (1 + 2 margin), border replicated",
+        "mirror_average": bool(args.mirror_average),
     }
     val = data.splits.get("val")
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)

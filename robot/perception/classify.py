@@ -4,7 +4,9 @@ The model (``models/classifier.onnx``, trained by ``robot train classifier``, do
 takes a square crop centred on the box, ``margin`` of the box's longer side added on every
 side, resampled to ``size`` x ``size`` RGB, scaled and normalised per channel as its card says.
 Its classes are the obstacle classes plus ``background`` (a crop with no obstacle in it), so a
-detection that is really a patch of floor or wall is recognised as such. :func:`crop_box` and
+detection that is really a patch of floor or wall is recognised as such. A card with
+``preprocess.mirror_average`` set has each crop's probabilities averaged with those of its
+mirror image (one run of twice the batch). :func:`crop_box` and
 :func:`classifier_input` are the preprocessing; the trainer and ``robot eval classifier`` use
 the same functions.
 """
@@ -86,6 +88,8 @@ class ObstacleClassifier:
         self.preprocess = card.preprocess
         self.margin = float(card.preprocess.get("margin", 0.15))
         self.size = int(card.preprocess["size"][0])
+        #: average each crop's probabilities with its mirror image's (the card's ``mirror_average``)
+        self.mirror_average = bool(card.preprocess.get("mirror_average", False))
 
     def crops(self, rgb: np.ndarray, boxes: Sequence[Sequence[float]]) -> list[np.ndarray]:
         return [crop_box(rgb, box, margin=self.margin, size=self.size) for box in boxes]
@@ -94,7 +98,12 @@ class ObstacleClassifier:
         """(N, classes) probabilities for crops made by :meth:`crops`."""
         if not len(crops):
             return np.zeros((0, len(self.classes)), np.float32)
-        return self.model.run(classifier_input(crops, self.preprocess))[0]
+        x = classifier_input(crops, self.preprocess)
+        if not self.mirror_average:
+            return self.model.run(x)[0]
+        # one run on the crops and their mirror images (an obstacle seen from its other side)
+        p = self.model.run(np.concatenate([x, x[:, :, :, ::-1]]))[0]
+        return (p[: len(x)] + p[len(x) :]) / 2
 
     def classify(self, frame: Frame, boxes: Sequence[Sequence[float]]) -> tuple[ObstacleClass, ...]:
         """One :class:`ObstacleClass` per box (x0, y0, x1, y1), in the boxes' order."""
