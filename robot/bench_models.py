@@ -3,7 +3,8 @@ threads), and the whole per-frame perception projected to the Pi 4.
 
 The per-frame perception is every stage that runs on each camera frame: the DCT/DWT detection
 (the kernels' whole stage at 320x240), the U-Net, the detector, the classifier on the frame's
-obstacle crops and the position MLP on their boxes (``CROPS_PER_FRAME`` of each, batched), and
+obstacle crops and the position MLP on their boxes (``CROPS_PER_FRAME`` of each, batched; twice
+as many crops for a classifier whose card has ``mirror_average``), and
 the place classifier (it could run less often; it is counted on every frame here). The stages
 are independent jobs of the loop's compute pool, so the frame's time on ``cores`` cores is the
 makespan of the stages scheduled longest-first onto that many cores; the projection multiplies
@@ -60,6 +61,9 @@ def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: i
             median_n, p99_n = _median_ms(many, 1, repeats)
             row[f"threads_{threads}"] = {"median_ms": round(median_n, 4), "p99_ms": round(p99_n, 4)}
         batch = PER_FRAME.get(path.stem, 1)
+        if card.preprocess.get("mirror_average"):
+            batch *= 2  # the classifier runs each crop and its mirror image (robot.perception.classify)
+            row["mirror_average"] = True
         if batch > 1:
             median_b, _ = _median_ms(one, batch, repeats)
             row[f"batch_{batch}_median_ms"] = round(median_b, 4)

@@ -36,3 +36,17 @@ def test_bench_models_and_budget_on_a_small_model(tmp_path: Path) -> None:
     assert budget["missing_models"] == ["classifier", "detector", "place", "segment"]
     assert budget["pi4_frame_ms_estimate"]["cores_3"] == pytest.approx(budget["frame_ms"]["cores_3"] * 10, abs=0.01)
     assert budget["within_budget_on_3_cores"] == (budget["pi4_frame_ms_estimate"]["cores_3"] <= BUDGET_MS)
+
+
+def test_a_mirror_averaging_classifier_is_costed_for_twice_the_crops(tmp_path: Path) -> None:
+    import torch
+
+    seed_everything(0, threads=1)
+    model = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(12, 3))
+    path = tmp_path / "classifier.onnx"
+    worst = export_onnx(model, (torch.randn(2, 3, 2, 2),), path, input_names=["crop"], output_names=["probabilities"])
+    finish_card(path, name="classifier", task="classifier", preprocess={"mirror_average": True}, dataset={}, training={},
+                parameters=count_parameters(model), metrics={}, parity_max_abs=worst, threads=(1,))
+    row = bench_models(models_dir=tmp_path, threads=1, repeats=10)["classifier"]
+    assert row["mirror_average"] is True and "batch_8_median_ms" in row and "batch_4_median_ms" not in row
+    assert row["per_frame_ms"] == row["batch_8_median_ms"]
