@@ -220,3 +220,30 @@ def test_size_sets_the_input_and_the_grid(tmp_path: Path) -> None:
     for bad in ("200x150", "32x32", "big"):
         with pytest.raises(UsageError, match="`--size`"):
             parse_size(bad)
+
+
+def test_progressive_resizing_plans_the_early_epochs_smaller_and_refuses_bad_plans() -> None:
+    from robot.learn.detector import parse_progressive
+
+    assert parse_progressive(None, (320, 240), 3) == [(320, 240)] * 3
+    assert parse_progressive("192x144:2,256x192:1", (320, 240), 5) == [(192, 144)] * 2 + [(256, 192)] + [(320, 240)] * 2
+    for bad, message in (("192x144", "expected WxH:EPOCHS"), ("192x144:0", "expected WxH:EPOCHS"),
+                         ("400x304:1", "larger than --size 320x240"), ("192x144:5", "leave none of the 5"),
+                         ("200x150:1", "`--size`")):
+        with pytest.raises(UsageError, match=message):
+            parse_progressive(bad, (320, 240), 5)
+
+
+def test_progressive_training_ends_at_the_final_size_and_records_the_plan(tmp_path: Path) -> None:
+    """The early epochs at a smaller input: the exported network and its card have the final
+    size, the card lists each epoch's size, and the loss still falls."""
+    from robot.learn.detector import STRIDE, train
+
+    data = write_dataset(tmp_path / "d", frames=4)
+    out = tmp_path / "progressive.onnx"
+    train(train_args(data, out, size="192x144", progressive="128x96:3", epochs=8))
+    card = read_card(out)
+    assert card.inputs[0].shape == ("batch", 3, 144, 192)
+    assert card.outputs[0].shape == ("batch", (192 // STRIDE) * (144 // STRIDE), 4)
+    assert card.training["input_sizes"] == ["128x96"] * 3 + ["192x144"] * 5
+    assert card.training["loss_history"][-1] < card.training["loss_history"][0]

@@ -14,7 +14,9 @@ Targets: a cell is positive for a box when its centre lies inside the box and wi
 cells of the box's centre (the cell holding the centre always is); a cell claimed by two boxes
 takes the smaller. Losses: sigmoid focal loss on the classes (alpha 0.25, gamma 2), GIoU on
 the positive cells' boxes weighted by their centre-ness target, BCE on the centre-ness.
-AdamW, one-cycle schedule, horizontal flips. Objects with a side under ``MIN_SIDE_PX`` pixels
+AdamW, one-cycle schedule, horizontal flips. ``--progressive 192x144:4,256x192:2`` trains the
+first epochs at smaller inputs (progressive resizing: the network is fully convolutional, so
+only the grid of cell centres changes), which buys a larger final input for the same time. Objects with a side under ``MIN_SIDE_PX`` pixels
 are not taught (nor counted as misses by ``robot eval detector``).
 """
 
@@ -49,6 +51,34 @@ def parse_size(text: str) -> tuple[int, int]:
     from robot.learn.common import parse_input_size
 
     return parse_input_size(text, multiple=16, lo=64, hi=640, example="192x144")
+
+
+def parse_progressive(text: str | None, size: tuple[int, int], epochs: int) -> list[tuple[int, int]]:
+    """``--progressive WxH:N[,WxH:N...]``: the input size of each epoch, the listed sizes for
+    their epochs first, ``size`` for the rest (at least one epoch)."""
+    plan: list[tuple[int, int]] = []
+    for part in (text or "").split(","):
+        if not part.strip():
+            continue
+        spec, sep, count = part.strip().rpartition(":")
+        if not sep or not count.isdigit() or int(count) < 1:
+            raise UsageError(f"`--progressive`: expected WxH:EPOCHS[,WxH:EPOCHS], e.g. 192x144:4; got {part!r}")
+        w, h = parse_size(spec)
+        if w > size[0] or h > size[1]:
+            raise UsageError(f"`--progressive`: {spec} is larger than --size {size[0]}x{size[1]}; "
+                             "the early sizes must not exceed the final one")
+        plan += [(w, h)] * int(count)
+    if len(plan) >= epochs:
+        raise UsageError(f"`--progressive`: {len(plan)} epochs at smaller sizes leave none of the {epochs} "
+                         f"(--epochs) at --size {size[0]}x{size[1]}")
+    return plan + [size] * (epochs - len(plan))
+
+
+def grid_centres(size: tuple[int, int]) -> np.ndarray:
+    """The head's cell centres (cells, 2) x y in input pixels, row by row."""
+    w, h = size[0] // STRIDE, size[1] // STRIDE
+    ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    return (np.stack([xs, ys], -1).reshape(-1, 2) * STRIDE + STRIDE / 2).astype(np.float32)
 
 
 def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -164,10 +194,7 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE) -> Any:
             self.reg = nn.Conv2d(64, 4, 1)
             self.ctr = nn.Conv2d(64, 1, 1)
             nn.init.constant_(self.cls.bias, -math.log(99.0))  # prior 0.01 (focal loss)
-            w, h = size[0] // STRIDE, size[1] // STRIDE
-            ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
-            centres = torch.stack([xs, ys], -1).reshape(-1, 2).float() * STRIDE + STRIDE / 2
-            self.register_buffer("centres", centres)
+            self.register_buffer("centres", torch.from_numpy(grid_centres(size)))
 
         def raw(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             c3 = self.c3(self.stem(x))
@@ -222,6 +249,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="use at most this many frames per split (quick runs)")
     parser.add_argument("--size", default=f"{INPUT_SIZE[0]}x{INPUT_SIZE[1]}",
                         help=f"network input WxH, multiples of 16 (default {INPUT_SIZE[0]}x{INPUT_SIZE[1]})")
+    parser.add_argument("--progressive", default=None, metavar="WxH:N[,WxH:N]",
+                        help="progressive resizing: the first N epochs at the smaller input WxH, then --size "
+                             "(e.g. 192x144:4,256x192:2)")
 
 
 def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], classes: list[np.ndarray],
@@ -287,6 +317,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         if value < 1:
             raise UsageError(f"{flag} must be at least 1; got {value}")
     size = parse_size(args.size)
+    plan = parse_progressive(args.progressive, size, args.epochs)
     from robot.learn.dataset import index_hash, open_dataset
 
     meta = open_dataset(args.data).meta
@@ -299,7 +330,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"{args.data}: the train split has {len(train_set['images'])} frames; the detector needs at least 2")
     seed_everything(args.seed, args.threads)
     model = build_detector(len(classes), size)
-    centres_np = model.centres.numpy()
     # NHWC halves the time of PyTorch's CPU depthwise convolutions (measured: 1.45 -> 0.74 s per
     # batch of 32 at 256x192 on one thread); the export goes back to the default layout
     model = model.to(memory_format=torch.channels_last)
@@ -308,8 +338,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=args.lr, total_steps=steps, pct_start=0.1)
     rng = np.random.default_rng(args.seed)
     history = []
-    for _epoch in range(args.epochs):
+    for _epoch, epoch_size in enumerate(plan):
         model.train()
+        centres_np = grid_centres(epoch_size)
+        centres_t = torch.from_numpy(centres_np)
+        box_scale = np.array([epoch_size[0] / size[0], epoch_size[1] / size[1]] * 2, np.float32)
         order = rng.permutation(len(train_set["images"]))
         total = 0.0
         for start in range(0, len(order), args.batch):
@@ -317,15 +350,17 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             flips = rng.random(len(idx)) < 0.5
             images = train_set["images"][idx]
             images = np.where(flips[:, None, None, None], images[:, :, ::-1], images)
+            if epoch_size != size:  # as the runtime's preprocess would resize the frame
+                images = np.stack([cv2.resize(im, epoch_size, interpolation=cv2.INTER_AREA) for im in images])
             x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0  # NHWC in memory
             cls_t, box_t, pos = _batch_targets(
-                torch, centres_np, [train_set["boxes"][i] for i in idx], [train_set["classes"][i] for i in idx],
-                [train_set["ignore"][i] for i in idx], flips, len(classes), size)
+                torch, centres_np, [train_set["boxes"][i] * box_scale for i in idx], [train_set["classes"][i] for i in idx],
+                [train_set["ignore"][i] for i in idx], flips, len(classes), epoch_size)
             cls, ltrb, ctr = model.raw(x)
             n_pos = max(1.0, float(pos.sum()))
             loss = focal_loss(torch, cls, cls_t) / n_pos
             if pos.any():
-                c = model.centres[None].expand(len(idx), -1, -1)[pos]
+                c = centres_t[None].expand(len(idx), -1, -1)[pos]
                 pred = torch.stack([c[:, 0] - ltrb[pos][:, 0], c[:, 1] - ltrb[pos][:, 1],
                                     c[:, 0] + ltrb[pos][:, 2], c[:, 1] + ltrb[pos][:, 3]], -1)
                 target_ctr = centreness(torch, c, box_t[pos])
@@ -337,7 +372,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             schedule.step()
             total += loss.item() * len(idx)
         history.append(round(total / len(order), 4))
-        print(f"detector epoch {_epoch + 1}/{args.epochs}: loss {history[-1]}", file=sys.stderr, flush=True)
+        print(f"detector epoch {_epoch + 1}/{args.epochs} at {epoch_size[0]}x{epoch_size[1]}: loss {history[-1]}",
+              file=sys.stderr, flush=True)
     model = model.to(memory_format=torch.contiguous_format).eval()
     example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), size).repeat(2, axis=0))
     worst = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["boxes", "scores"])
@@ -371,7 +407,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                  "ignored": f"boxes with a side < {MIN_SIDE_PX} px", "limit": args.limit},
         training={"epochs": args.epochs, "batch": args.batch, "optimiser": "AdamW (weight decay 5e-4)", "lr": args.lr,
                   "schedule": "one-cycle", "loss": "focal (classes) + centre-ness-weighted GIoU (boxes) + BCE (centre-ness)",
-                  "augment": "horizontal flip", "seed": args.seed, "loss_history": history,
+                  "augment": "horizontal flip", "input_sizes": [f"{w}x{h}" for w, h in plan], "seed": args.seed, "loss_history": history,
                   "architecture": "GhostNet backbone to stride 16 + global context, FPN to stride 8, FCOS-style head"},
         parameters=count_parameters(model),
         metrics=metrics,
