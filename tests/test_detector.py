@@ -167,6 +167,7 @@ def test_detector_trains_exports_and_scores_through_onnxruntime(tmp_path: Path) 
     assert card.inputs[0].shape == ("batch", 3, 144, 192)
     assert [o.name for o in card.outputs] == ["boxes", "scores"] and card.outputs[1].shape == ("batch", 432, 2)
     assert card.classes == tuple(CLASSES) and card.training["onnx_parity_max_abs"] <= 1e-4
+    assert card.training["onnx_parity_units"] == "boxes / 192 px, scores"
     assert card.training["loss_history"][-1] < card.training["loss_history"][0]
     assert card.latency_ms["threads_1"]["median"] > 0
     result = evaluate(argparse.Namespace(data=data, model=out, json=True))

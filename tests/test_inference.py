@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from robot.errors import UsageError
 from robot.inference import ModelError, OnnxModel, read_card
 from robot.learn.common import count_parameters, export_onnx, finish_card, seed_everything
 
@@ -40,6 +41,33 @@ def test_export_writes_a_card_with_the_graph_shapes_parity_and_latency(tiny: Pat
     assert card.parameters == 3 * 8 * 9 + 8 + 8 * 4 + 4
     lat = card.latency_ms["threads_1"]
     assert lat["median"] > 0 and lat["pi4_estimate_median"] == pytest.approx(lat["median"] * 10, rel=1e-3)
+
+
+def test_export_refuses_outputs_that_differ_and_compares_pixel_outputs_in_their_units(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import onnxruntime as ort
+    import torch
+
+    seed_everything(0, threads=1)
+    model = torch.nn.Sequential(torch.nn.Linear(4, 2))
+    x = (torch.randn(3, 4),)
+    run = ort.InferenceSession.run
+
+    def off_by(delta: float):  # onnxruntime's outputs moved by delta from PyTorch's
+        return lambda self, names, feed, *a: [o + np.float32(delta) for o in run(self, names, feed, *a)]
+
+    monkeypatch.setattr(ort.InferenceSession, "run", off_by(5e-4))
+    with pytest.raises(UsageError, match=r"m\.onnx.*more than 0\.0001: boxes 5\.\d+e-04"):
+        export_onnx(model, x, tmp_path / "m.onnx", input_names=["x"], output_names=["boxes"])
+    # the same difference on an output in pixels of a 320-px input is 1.6e-6 of it
+    worst = export_onnx(model, x, tmp_path / "m.onnx", input_names=["x"], output_names=["boxes"], scales=(320.0,))
+    assert worst == pytest.approx(5e-4 / 320, rel=0.05)
+    monkeypatch.setattr(ort.InferenceSession, "run", off_by(0.05))
+    with pytest.raises(UsageError, match=r"boxes 1\.\d+e-04 \(in units of 320\)"):
+        export_onnx(model, x, tmp_path / "m.onnx", input_names=["x"], output_names=["boxes"], scales=(320.0,))
+    with pytest.raises(UsageError, match=r"scales \(1\.0, 2\.0\) must hold one positive number per output \(1\)"):
+        export_onnx(model, x, tmp_path / "m.onnx", input_names=["x"], output_names=["boxes"], scales=(1.0, 2.0))
 
 
 def test_model_runs_any_batch_and_rejects_wrong_inputs(tiny: Path) -> None:

@@ -5,7 +5,10 @@ does. :func:`require_torch` turns a missing PyTorch into a one-line usage error.
 
 The export (:func:`export_onnx`) uses ``torch.onnx.export(dynamo=True)``, then
 ``onnx.checker.check_model(full_check=True)``, then runs the same inputs through PyTorch and
-onnxruntime and refuses a file whose outputs differ by more than ``PARITY_ATOL`` (1e-4).
+onnxruntime and refuses a file whose outputs differ by more than ``PARITY_ATOL`` (1e-4). An
+output in other units than about one (the detector's boxes, in input pixels up to 320) is
+compared in units of its ``scales`` entry: at 320 px one float32 step is 3e-5 px, so an absolute
+1e-4 would measure rounding, not the export.
 """
 
 from __future__ import annotations
@@ -219,10 +222,11 @@ def export_onnx(
     input_names: list[str],
     output_names: list[str],
     dynamic_batch: bool = True,
+    scales: tuple[float, ...] | None = None,
 ) -> float:
     """Export ``model`` (eval mode) to ``path``, check it, and return the largest absolute
     difference between PyTorch's and onnxruntime's outputs on ``examples`` (<= PARITY_ATOL,
-    else :class:`UsageError`)."""
+    else :class:`UsageError`), each output's divided by its entry in ``scales`` (default 1)."""
     torch = require_torch()
     import onnx
     import onnxruntime as ort
@@ -245,9 +249,15 @@ def export_onnx(
     expected = expected if isinstance(expected, tuple | list) else (expected,)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     found = session.run(None, {name: x.detach().cpu().numpy() for name, x in zip(input_names, examples, strict=True)})
-    worst = max(float(np.max(np.abs(e.detach().cpu().numpy() - f))) for e, f in zip(expected, found, strict=True))
+    scales = scales if scales is not None else (1.0,) * len(found)
+    if len(scales) != len(found) or not all(s > 0 for s in scales):
+        raise UsageError(f"{path}: scales {scales} must hold one positive number per output ({len(found)})")
+    diffs = [float(np.max(np.abs(e.detach().cpu().numpy() - f))) / s for e, f, s in zip(expected, found, scales, strict=True)]
+    worst = max(diffs)
     if not worst <= PARITY_ATOL:
-        raise UsageError(f"{path}: onnxruntime's outputs differ from PyTorch's by {worst:.2e} (> {PARITY_ATOL:g})")
+        parts = ", ".join(f"{name} {d:.2e}" + (f" (in units of {s:g})" if s != 1 else "")
+                          for name, d, s in zip(output_names, diffs, scales, strict=True))
+        raise UsageError(f"{path}: onnxruntime's outputs differ from PyTorch's by more than {PARITY_ATOL:g}: {parts}")
     return worst
 
 
