@@ -225,13 +225,16 @@ def export_onnx(
     scales: tuple[float, ...] | None = None,
 ) -> float:
     """Export ``model`` (eval mode) to ``path``, check it, and return the largest absolute
-    difference between PyTorch's and onnxruntime's outputs on ``examples`` (<= PARITY_ATOL,
-    else :class:`UsageError`), each output's divided by its entry in ``scales`` (default 1)."""
+    difference between PyTorch's and onnxruntime's outputs on ``examples``, each output's divided
+    by its entry in ``scales`` (default 1): <= PARITY_ATOL, else :class:`UsageError`."""
+    path = Path(path)
+    scales = scales if scales is not None else (1.0,) * len(output_names)
+    if len(scales) != len(output_names) or not all(s > 0 for s in scales):
+        raise UsageError(f"{path}: scales {scales} must hold one positive number per output ({len(output_names)})")
     torch = require_torch()
     import onnx
     import onnxruntime as ort
 
-    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model.eval()
     dynamic_shapes = None
@@ -249,9 +252,6 @@ def export_onnx(
     expected = expected if isinstance(expected, tuple | list) else (expected,)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     found = session.run(None, {name: x.detach().cpu().numpy() for name, x in zip(input_names, examples, strict=True)})
-    scales = scales if scales is not None else (1.0,) * len(found)
-    if len(scales) != len(found) or not all(s > 0 for s in scales):
-        raise UsageError(f"{path}: scales {scales} must hold one positive number per output ({len(found)})")
     diffs = [float(np.max(np.abs(e.detach().cpu().numpy() - f))) / s for e, f, s in zip(expected, found, scales, strict=True)]
     worst = max(diffs)
     if not worst <= PARITY_ATOL:

@@ -376,9 +376,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
               file=sys.stderr, flush=True)
     model = model.to(memory_format=torch.contiguous_format).eval()
     example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), size).repeat(2, axis=0))
-    # boxes are input pixels: compared as fractions of the input's larger side (common.py)
+    box_units = max(size)  # boxes are input pixels: compared as fractions of the input's larger side (common.py)
     worst = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["boxes", "scores"],
-                        scales=(float(max(size)), 1.0))
+                        scales=(float(box_units), 1.0))
 
     from robot.eval.detector import score_split
     from robot.inference import ModelCard, OnnxModel
@@ -409,7 +409,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                  "ignored": f"boxes with a side < {MIN_SIDE_PX} px", "limit": args.limit},
         training={"epochs": args.epochs, "batch": args.batch, "optimiser": "AdamW (weight decay 5e-4)", "lr": args.lr,
                   "schedule": "one-cycle", "loss": "focal (classes) + centre-ness-weighted GIoU (boxes) + BCE (centre-ness)",
-                  "augment": "horizontal flip", "onnx_parity_units": f"boxes / {max(size)} px, scores",
+                  "augment": "horizontal flip", "onnx_parity_units": f"boxes / {box_units} px, scores",
                   "input_sizes": [f"{w}x{h}" for w, h in plan], "seed": args.seed, "loss_history": history,
                   "architecture": "GhostNet backbone to stride 16 + global context, FPN to stride 8, FCOS-style head"},
         parameters=count_parameters(model),
