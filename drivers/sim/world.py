@@ -1128,7 +1128,12 @@ def _display_path(path: Path) -> str:
 
 
 def load_world(name_or_path: str | Path) -> WorldSpec:
-    """Load and validate a world: a bundled name (``"office"``) or a path to a ``.toml`` file."""
+    """Load and validate a world: a bundled name (``"office"``), a generated one
+    (``"generated:17"``, :mod:`drivers.sim.generate`) or a path to a ``.toml`` file."""
+    if isinstance(name_or_path, str) and name_or_path.startswith("generated:"):
+        from drivers.sim.generate import generated_world
+
+        return generated_world(name_or_path)
     if isinstance(name_or_path, Path) or name_or_path.endswith(".toml") or "/" in name_or_path:
         path = Path(name_or_path)
         if not path.is_file():
@@ -1138,7 +1143,7 @@ def load_world(name_or_path: str | Path) -> WorldSpec:
         if name_or_path not in names:
             raise WorldNotFound(
                 name_or_path, "world", name_or_path,
-                "a bundled world (" + ", ".join(map(repr, names)) + ") or a path to a .toml file",
+                "a bundled world (" + ", ".join(map(repr, names)) + "), generated:N or a path to a .toml file",
                 hint=_close_match(name_or_path, names))
         path = WORLDS_DIR / f"{name_or_path}.toml"
     file = _display_path(path)

@@ -8,5 +8,5 @@ subparsers (``sub.add_parser(NAME, ...)``) and sets ``func=run`` as its default,
 
 #: module names under ``robot.commands``, in the order ``robot --help`` lists them
 MODULES: tuple[str, ...] = (
-    "run", "drive", "teleop", "check", "motors_off", "calibrate", "replay", "report", "dataset", "train",
+    "run", "drive", "teleop", "check", "motors_off", "calibrate", "replay", "report", "world", "dataset", "train",
 )

@@ -18,6 +18,22 @@ def _names(flag: str, text: str) -> list[str]:
     return items
 
 
+def world_names(text: str) -> list[str]:
+    """``--worlds``: names and paths, with ``bundled`` for every bundled world and
+    ``generated:A-B`` for generated worlds A to B."""
+    from drivers.sim.generate import expand_generated
+    from drivers.sim.world import WorldError, bundled_worlds
+
+    out: list[str] = []
+    for item in _names("--worlds", text):
+        try:
+            expanded = expand_generated(item)
+        except WorldError:
+            raise UsageError(f"`--worlds`: {item!r} must be a range generated:A-B with A <= B") from None
+        out.extend(bundled_worlds() if item == "bundled" else expanded or [item])
+    return out
+
+
 def _seeds(text: str, flag: str = "--seeds") -> list[int]:
     """``0,1,2`` or a range ``0-9``."""
     seeds: list[int] = []
@@ -42,7 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("dataset", help="render a labelled dataset from the simulated worlds (robot-dataset/1)")
     p.add_argument("--out", type=Path, required=True, help="folder to write (missing or empty)")
     p.add_argument("--worlds", default=None,
-                   help="comma-separated bundled world names or .toml files (default: every bundled world)")
+                   help="comma-separated world names: bundled names, `bundled` (all of them), generated:N or "
+                        "generated:A-B (procedural layouts), .toml files (default: every bundled world)")
     p.add_argument("--frames-per-world", type=int, default=300,
                    help="frames per world, spread evenly over the seeds (default 300)")
     p.add_argument("--seeds", default="0,1,2", help="episode seeds, comma-separated or a range 0-9 (default 0,1,2)")
@@ -71,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from drivers.sim.world import WorldError, bundled_worlds
     from robot.learn.dataset import make_plan, prepare_out, write_dataset
 
-    worlds = _names("--worlds", args.worlds) if args.worlds is not None else bundled_worlds()
+    worlds = world_names(args.worlds) if args.worlds is not None else bundled_worlds()
     test = _names("--split-test", args.split_test) if args.split_test else ([] if args.split_test == "" else None)
     val = _names("--split-val", args.split_val) if args.split_val else ([] if args.split_val == "" else None)
     plan = make_plan(
