@@ -164,3 +164,12 @@ def test_robot_world_generate_writes_a_loadable_file(tmp_path: Path, capsys: pyt
     assert (tmp_path / "w.png").stat().st_size > 1000
     assert main(["world", "generate", "--seed", "7"]) == 0
     assert tomllib.loads(capsys.readouterr().out)["name"] == "generated_7"
+
+
+def test_the_family_does_not_change_silently() -> None:
+    """Datasets name their worlds as generated:N: a change to the generator changes those
+    datasets. Change this hash only with the generator, and say so in docs/datasets.md."""
+    import hashlib
+
+    text = "".join(world_toml(generate_world_data(s)) for s in range(4))
+    assert hashlib.sha256(text.encode()).hexdigest() == "81d947220b2200cf9866248dad9bb4771817b11ddfd65f315a4c1ed0c22ced22"

@@ -232,7 +232,6 @@ def _turn(rooms: list[tuple[float, ...]], quarter: int) -> list[tuple[float, ...
 
 def _assign_kinds(rooms: Sequence[tuple[float, ...]], kinds: list[str | None], rng: np.random.Generator) -> list[str]:
     cycle = [str(k) for k in rng.permutation(["office", "lab", "storage"])]
-    out: list[str] = []
     hall_done = False
     by_area = sorted(range(len(rooms)), key=lambda i: -(rooms[i][2] - rooms[i][0]) * (rooms[i][3] - rooms[i][1]))
     chosen: dict[int, str] = {}
@@ -245,11 +244,9 @@ def _assign_kinds(rooms: Sequence[tuple[float, ...]], kinds: list[str | None], r
         elif not hall_done and (x1 - x0) * (y1 - y0) >= 16.0 and rng.random() < 0.6:
             chosen[i] = "hall"
             hall_done = True
-        else:
-            chosen[i] = cycle[len([k for k in chosen.values() if k in cycle]) % len(cycle)]
-    for i in range(len(rooms)):
-        out.append(chosen[i])
-    return out
+        else:                                   # offices, labs and store rooms in turn
+            chosen[i] = cycle[sum(k in cycle for k in chosen.values()) % len(cycle)]
+    return [chosen[i] for i in range(len(rooms))]
 
 
 # ---------------------------------------------------------------------------------------
@@ -479,7 +476,8 @@ def longest_echo_gap(spec: WorldSpec, step_m: float = 0.05) -> float:
 # obstacles
 
 
-def _obstacle(kind: str, name: str, at: tuple[float, float], rng: np.random.Generator) -> dict[str, Any]:
+def _obstacle(kind: str, rng: np.random.Generator) -> dict[str, Any]:
+    """Class, shape and size of one obstacle of ``kind`` (a catalogue entry of :data:`KIND_OBSTACLES`)."""
     u = rng.uniform
     axis_yaw = float(rng.choice([0.0, 90.0]))
     if kind == "crate":
@@ -530,8 +528,7 @@ def _place_obstacles(spec: WorldSpec, kinds: Sequence[str], rng: np.random.Gener
             for _attempt in range(40):
                 x0, y0, x1, y1 = room.footprint
                 at = (_q(rng.uniform(x0 + 0.3, x1 - 0.3)), _q(rng.uniform(y0 + 0.3, y1 - 0.3)))
-                raw = _obstacle(what, "", at, rng)
-                raw["at"] = list(at)
+                raw = {**_obstacle(what, rng), "at": list(at)}
                 shape = obstacle_shape(_as_obstacle("candidate", raw))
                 if (all(shape_distance(shape, s) > 0.25 for s in walls)
                         and all(shape_distance(shape, s) > 0.2 for s in placed)
