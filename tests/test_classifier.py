@@ -235,3 +235,18 @@ def test_train_all_reruns_the_command_each_card_records(tmp_path: Path, capsys: 
     assert main(["train", "all", "--cards", str(committed), "--dry-run"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"{committed / 'classifier.json'}: `training.command` must be" in err
+
+
+def test_train_refuses_stdout_redirected_onto_its_own_card(tmp_path: Path) -> None:
+    """``robot train ... --out m.onnx --json > m.json`` would write the metrics over the card."""
+    import subprocess
+    import sys
+
+    card = tmp_path / "m.json"
+    with card.open("w") as stdout:
+        done = subprocess.run(
+            [sys.executable, "-m", "robot", "train", "classifier", "--data", str(tmp_path / "nowhere"),
+             "--out", str(tmp_path / "m.onnx"), "--json"], stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=60)
+    assert done.returncode == 2
+    assert f"stdout is redirected to {card}, the model card this training writes" in done.stderr
+    assert card.read_text() == ""

@@ -75,7 +75,28 @@ def _train(args: argparse.Namespace) -> dict:  # type: ignore[type-arg]
     return metrics
 
 
+def _check_stdout_is_not(path: Path, what: str) -> None:
+    """Refuse to start when stdout is redirected onto ``path`` (``--json > models/x.json``
+    would write the metrics over the card the training writes there)."""
+    import os
+    import sys
+
+    from robot.errors import UsageError
+
+    try:
+        out, target = os.fstat(sys.stdout.fileno()), path.stat()
+    except (OSError, ValueError, AttributeError):      # no such file yet, or no real stdout
+        return
+    if (out.st_dev, out.st_ino) == (target.st_dev, target.st_ino):
+        raise UsageError(f"stdout is redirected to {path}, the {what} this training writes; "
+                         "send the output to another file")
+
+
 def run(args: argparse.Namespace) -> int:
+    from robot.inference import card_path
+
+    _check_stdout_is_not(card_path(args.out), "model card")
+    _check_stdout_is_not(Path(args.out), "model file")
     metrics = _train(args)
     print(json.dumps(metrics, indent=2) if args.json else f"{args.model}: wrote {args.out} ({_brief(metrics)})")
     return 0
