@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     sim = sub.add_parser("sim", help="drive the simulated robot on a world (virtual time)")
-    sim.add_argument("--world", default="office", help="bundled world name or path to a world TOML (default: office)")
+    sim.add_argument("--world", default="office", help="bundled world name, generated:N or path to a world TOML (default: office)")
     sim.add_argument("--duration", type=_positive_float("--duration"), default=60.0, help="sim seconds (default 60)")
     sim.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sim.add_argument("--out", type=Path, default=None, help="run folder (default runs/<UTC time>-<world>)")
@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("stage", choices=("detection", *EVAL_MODELS), help="what to evaluate")
     where = ev.add_mutually_exclusive_group()
     where.add_argument("--dataset", type=Path, help="a folder in CDnet layout (input/, groundtruth/, ROI.bmp, temporalROI.txt)")
-    where.add_argument("--world", help="simulated drives on this world (bundled name or TOML path)")
+    where.add_argument("--world", help="simulated drives on this world (bundled name, generated:N or TOML path)")
     where.add_argument("--video", type=Path, help="a video without ground truth: the fraction of frames with detections")
     ev.add_argument("--method", action="append", default=None, help="only these methods (repeatable)")
     ev.add_argument("--duration", type=_positive_float("--duration"), default=40.0, help="sim seconds per drive (--world)")
