@@ -91,12 +91,16 @@ def generated_world(name: str) -> WorldSpec:
     m = _NAME.match(name)
     if not m:
         raise WorldError("<arguments>", "world", name, "generated:N with N a non-negative integer")
-    seed = int(m.group(1))
-    return parse_world(generate_world_data(seed), file=f"{PREFIX}{seed}")
+    return generate_world(int(m.group(1)))[1]
 
 
 def generate_world_data(seed: int) -> dict[str, Any]:
     """The TOML data of generated world ``seed`` (what :func:`world_toml` writes)."""
+    return generate_world(seed)[0]
+
+
+def generate_world(seed: int) -> tuple[dict[str, Any], WorldSpec]:
+    """Generated world ``seed``: its TOML data and the :class:`WorldSpec` they load to."""
     if seed < 0:
         raise WorldError("<arguments>", "seed", seed, "a non-negative integer")
     rng = np.random.default_rng([0x57_0E1D, seed])
@@ -104,13 +108,13 @@ def generate_world_data(seed: int) -> dict[str, Any]:
     for attempt in range(MAX_ATTEMPTS):
         try:
             data = _candidate(seed, rng)
-            parse_world(data, file=f"{PREFIX}{seed}")
+            data["description"] = (f"generated world {seed} (attempt {attempt + 1}): "
+                                   + ", ".join(f"{r['name']} ({r['kind']})" for r in data["rooms"]))
+            spec = parse_world(data, file=f"{PREFIX}{seed}")
         except (WorldError, _Reject) as exc:
             problems.append(str(exc))
             continue
-        data["description"] = (f"generated world {seed} (attempt {attempt + 1}): "
-                               + ", ".join(f"{r['name']} ({r['kind']})" for r in data["rooms"]))
-        return data
+        return data, spec
     raise RuntimeError(f"generated world {seed}: no valid candidate in {MAX_ATTEMPTS} attempts; last: {problems[-1]}")
 
 
@@ -297,10 +301,6 @@ def _walk(n: int, doors: Sequence[dict[str, Any]], rng: np.random.Generator) -> 
 def _inner(room: Sequence[float], margin: float = TAPE_MARGIN_M) -> tuple[float, float, float, float]:
     x0, y0, x1, y1 = room
     return x0 + margin, y0 + margin, x1 - margin, y1 - margin
-
-
-def _clamp(p: list[float], box: tuple[float, float, float, float]) -> list[float]:
-    return [min(max(p[0], box[0]), box[2]), min(max(p[1], box[1]), box[3])]
 
 
 def _crossing(door: dict[str, Any], into: Sequence[float]) -> tuple[int, int, list[float], list[float]]:

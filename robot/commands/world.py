@@ -22,17 +22,17 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.sim.generate import ECHO_RANGE_M, generate_world_data, longest_echo_gap, world_toml
-    from drivers.sim.world import WorldError, parse_world
+    from drivers.sim.generate import ECHO_RANGE_M, generate_world, longest_echo_gap, world_toml
+    from drivers.sim.world import WorldError
 
     if args.seed < 0:
         raise UsageError(f"`--seed` must be a non-negative integer; got {args.seed}")
     try:
-        data = generate_world_data(args.seed)
+        data, spec = generate_world(args.seed)
     except WorldError as exc:
         raise UsageError(str(exc)) from None
     text = world_toml(data)
-    gap = longest_echo_gap(parse_world(data, file=f"generated:{args.seed}"))
+    gap = longest_echo_gap(spec)
     if args.out is not None:
         args.out.write_text(text)
         print(f"wrote {data['name']} ({len(data['rooms'])} rooms, {len(data.get('obstacles', []))} obstacles) to {args.out}",
@@ -50,7 +50,6 @@ def run(args: argparse.Namespace) -> int:
 
         from robot.plots import _draw_map
 
-        spec = parse_world(data, file=f"generated:{args.seed}")
         fig, ax = plt.subplots(figsize=(8, 8))
         _draw_map(ax, spec)
         ax.autoscale()
