@@ -160,9 +160,12 @@ def test_class_folders_of_crops(tmp_path: Path) -> None:
             image = np.clip(np.asarray(colour, np.float32) + rng.normal(0, 10, (h, w, 3)), 0, 255).astype(np.uint8)
             cv2.imwrite(str(tmp_path / "crops" / name / f"{k}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     out = tmp_path / "mine.onnx"
-    metrics = classifier.train(train_args("classifier", tmp_path / "crops", out, "--epochs", "2", "--holdout", "0.25"))
+    metrics = classifier.train(train_args("classifier", tmp_path / "crops", out, "--epochs", "2", "--holdout", "0.25", "--size", "40"))
     card = read_card(out)
     assert card.classes == ("cup", "shoe") and card.dataset["crops"] == {"train": 12, "held-out": 4}
+    # LeNet-5's layers on 40x40 crops: 36 -> 18 -> 14 -> 7, so 16 x 7 x 7 into the first dense layer
+    assert card.inputs[0].shape == ("batch", 3, 40, 40) and card.preprocess["size"] == [40, 40]
+    assert card.parameters == 456 + 2416 + (16 * 7 * 7 * 120 + 120) + 10164 + (84 * 2 + 2)
     assert metrics["split"] == "held-out" and metrics["crops"] == 4 and "obstacle_vs_background" not in metrics
     result = classifier_eval.evaluate(eval_args(tmp_path / "crops", out))
     assert result["split"] == "held-out" and result["confusion"] == metrics["confusion"]
@@ -174,6 +177,8 @@ def test_bad_settings_are_usage_errors(tmp_path: Path) -> None:
     data = write_fixture_dataset(tmp_path / "data", {"train": 4, "val": 2, "test": 2})
     with pytest.raises(UsageError, match="--margin"):
         classifier.train(train_args("classifier", data, tmp_path / "m.onnx", "--margin", "2"))
+    with pytest.raises(UsageError, match="--size >= 16; got .*, 8$"):
+        classifier.train(train_args("classifier", data, tmp_path / "m.onnx", "--size", "8"))
     with pytest.raises(UsageError, match="gives no crops"):
         classifier.train(train_args("classifier", data, tmp_path / "m.onnx", "--min-box", "100", "--background", "0"))
     meta = json.loads((data / "dataset.json").read_text())
@@ -191,7 +196,7 @@ def test_crops_what_robot_dataset_writes(tmp_path: Path) -> None:
     data = write_tiny_dataset(tmp_path / "rendered", frames_per_world=3)
     meta = read_meta(data)
     classes = (*meta["obstacle_classes"], BACKGROUND)
-    crops = rendered_crops(data, "test", meta, classes, margin=0.15, min_box=8, min_pixels=60, min_visible=0.0,
+    crops = rendered_crops(data, "test", meta, classes, size=32, margin=0.15, min_box=8, min_pixels=60, min_visible=0.0,
                            background=1, jitter=False, seed=0)  # fmt: skip
     records = [json.loads(line) for f in (data / "test").glob("*/index.jsonl") for line in f.read_text().splitlines()]
     usable = [o for r in records for o in r["objects"] if o["pixels"] >= 60 and min(o["bbox"][2] - o["bbox"][0], o["bbox"][3] - o["bbox"][1]) >= 8]

@@ -100,6 +100,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         selection = card.dataset.get("selection", {})
         part = rendered_crops(
             data, "test", meta, card.classes,
+            size=int(card.preprocess["size"][0]),
             margin=float(card.preprocess.get("margin", 0.15)),
             min_box=int(selection.get("min_box_px", 8)),
             min_pixels=int(selection.get("min_pixels", 60)),
@@ -112,7 +113,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     else:
         folder = open_class_folder(data)
         indices, split, remap = scored_selection(folder, card, data, path)
-        part = folder_crops(folder, indices)
+        part = folder_crops(folder, indices, int(card.preprocess["size"][0]))
         part.labels = remap[part.labels]
     if not len(part):
         raise UsageError(f"--data {data}: no crops to score")

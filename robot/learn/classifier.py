@@ -1,13 +1,14 @@
 """``robot train classifier``: paper 001's LeNet-5 on obstacle crops.
 
-LeNet-5 (paper 001 Fig. 5, LeCun et al.): 32x32 RGB input, 5x5 convolution with 6 filters,
+LeNet-5 (paper 001 Fig. 5, LeCun et al.): 32x32 RGB input (``--size`` takes another side; the
+layers stay, only the first dense layer's input grows), 5x5 convolution with 6 filters,
 2x2 max pooling (paper 001 uses max pooling), 5x5 convolution with 16 filters, 2x2 max pooling,
 fully connected 120 -> 84 -> classes, ReLU activations; Adam (learning rate 0.001),
 class-weighted cross-entropy (the classes are unbalanced). The exported graph ends in a softmax.
 
 The crops (:func:`robot.perception.classify.crop_box`): a square centred on the box, the box's
 longer side plus ``margin`` (default 0.15) of it on every side, border pixels repeated outside
-the image, resampled to 32x32.
+the image, resampled to ``--size`` x ``--size``.
 
 Data (``--data``):
 
@@ -48,7 +49,7 @@ from robot.learn.folders import (
 )
 from robot.perception.classify import BACKGROUND, classifier_input, crop_box
 
-#: input side of LeNet-5
+#: input side of LeNet-5 (``--size`` chooses another; the layers stay LeNet-5's)
 SIZE = 32
 #: background crops whose label image holds more than this fraction of obstacle pixels are redrawn
 BACKGROUND_MAX_OBSTACLE = 0.02
@@ -58,6 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=60, help="passes over the training crops (default 60)")
     p.add_argument("--batch-size", type=int, default=128, help="default 128")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 0.001)")
+    p.add_argument("--size", type=int, default=SIZE, help=f"crop side in pixels, LeNet-5's input (default {SIZE}; at least 16)")
     p.add_argument("--margin", type=float, default=0.15, help="crop margin, fraction of the box's longer side (default 0.15)")
     p.add_argument("--min-box", type=int, default=8, help="rendered data: shortest box side in pixels to use it (default 8)")
     p.add_argument("--min-pixels", type=int, default=60, help="rendered data: least visible pixels of an object (default 60)")
@@ -83,8 +85,8 @@ class Crops:
         return len(self.labels)
 
 
-def _stack(images: list[np.ndarray]) -> np.ndarray:
-    return np.stack(images) if images else np.zeros((0, SIZE, SIZE, 3), np.uint8)
+def _stack(images: list[np.ndarray], size: int) -> np.ndarray:
+    return np.stack(images) if images else np.zeros((0, size, size, 3), np.uint8)
 
 
 def _usable(obj: dict[str, Any], min_box: int, min_pixels: int, min_visible: float) -> bool:
@@ -127,6 +129,7 @@ def rendered_crops(
     meta: dict[str, Any],
     classes: tuple[str, ...],
     *,
+    size: int,
     margin: float,
     min_box: int,
     min_pixels: int,
@@ -155,7 +158,7 @@ def rendered_crops(
                 raise UsageError(f"{folder / 'index.jsonl'}: frame {record['frame']}: class {obj['class']!r} is not one of {list(classes)}")
             boxes = [obj["bbox"], _jitter(rng, obj["bbox"], rgb.shape[:2])] if jitter else [obj["bbox"]]
             for box in boxes:
-                images.append(crop_box(rgb, box, margin=margin, size=SIZE))
+                images.append(crop_box(rgb, box, margin=margin, size=size))
                 labels.append(index[obj["class"]])
                 sources.append(f"{path}:{obj['class']}")
             x0, y0, x1, y1 = obj["bbox"]
@@ -166,18 +169,18 @@ def rendered_crops(
             for _ in range(background):
                 box = _background_box(rng, label_image, obstacle_ids, sides)
                 if box is not None:
-                    images.append(crop_box(rgb, box, margin=0.0, size=SIZE))
+                    images.append(crop_box(rgb, box, margin=0.0, size=size))
                     labels.append(index[BACKGROUND])
                     sources.append(f"{path}:{BACKGROUND}")
-    return Crops(_stack(images), np.asarray(labels, np.int64), sources)
+    return Crops(_stack(images, size), np.asarray(labels, np.int64), sources)
 
 
-def folder_crops(folder: ClassFolder, indices: np.ndarray) -> Crops:
+def folder_crops(folder: ClassFolder, indices: np.ndarray, size: int) -> Crops:
     images = []
     for i in indices:
         rgb = read_rgb(folder.paths[i])
-        images.append(crop_box(rgb, (0, 0, rgb.shape[1], rgb.shape[0]), margin=0.0, size=SIZE))
-    return Crops(_stack(images), folder.labels[indices].copy(), [str(folder.paths[i]) for i in indices])
+        images.append(crop_box(rgb, (0, 0, rgb.shape[1], rgb.shape[0]), margin=0.0, size=size))
+    return Crops(_stack(images, size), folder.labels[indices].copy(), [str(folder.paths[i]) for i in indices])
 
 
 @dataclass
@@ -198,7 +201,7 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
         classes = (*obstacle_classes, BACKGROUND) if args.background else obstacle_classes
         splits = {
             split: rendered_crops(
-                root, split, meta, classes, margin=args.margin, min_box=args.min_box, min_pixels=args.min_pixels,
+                root, split, meta, classes, size=args.size, margin=args.margin, min_box=args.min_box, min_pixels=args.min_pixels,
                 min_visible=args.min_visible,
                 background=args.background, jitter=split == "train", seed=args.seed,
             )
@@ -230,7 +233,7 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
         "holdout_seed": args.seed,
         "crops": {"train": len(kept), "held-out": len(held)},
     }
-    return CropData(folder.classes, {"train": folder_crops(folder, kept), "held-out": folder_crops(folder, held)}, dataset, "held-out")
+    return CropData(folder.classes, {"train": folder_crops(folder, kept, args.size), "held-out": folder_crops(folder, held, args.size)}, dataset, "held-out")
 
 
 def _counts(part: Crops, classes: tuple[str, ...]) -> dict[str, int]:
@@ -240,15 +243,16 @@ def _counts(part: Crops, classes: tuple[str, ...]) -> dict[str, int]:
 # -- the network --------------------------------------------------------------------------------
 
 
-def build_model(classes: int) -> Any:
-    """LeNet-5 with ReLU and max pooling (logits; the export adds the softmax)."""
+def build_model(classes: int, size: int = SIZE) -> Any:
+    """LeNet-5 with ReLU and max pooling on ``size`` x ``size`` crops (logits; the export adds the softmax)."""
     from torch import nn
 
+    side = ((size - 4) // 2 - 4) // 2  # after two 5x5 convolutions, each followed by 2x2 pooling
     return nn.Sequential(
         nn.Conv2d(3, 6, 5), nn.ReLU(), nn.MaxPool2d(2),
         nn.Conv2d(6, 16, 5), nn.ReLU(), nn.MaxPool2d(2),
         nn.Flatten(),
-        nn.Linear(16 * 5 * 5, 120), nn.ReLU(),
+        nn.Linear(16 * side * side, 120), nn.ReLU(),
         nn.Linear(120, 84), nn.ReLU(),
         nn.Linear(84, classes),
     )  # fmt: skip
@@ -266,10 +270,10 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     torch = require_torch()
     seed_everything(args.seed, args.threads)
-    if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0 or not 0 <= args.margin <= 1 or args.background < 0:
+    if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0 or not 0 <= args.margin <= 1 or args.background < 0 or args.size < 16:
         raise UsageError(
-            "--epochs and --batch-size must be >= 1, --lr > 0, --margin in [0, 1], --background >= 0; got "
-            f"{args.epochs}, {args.batch_size}, {args.lr}, {args.margin}, {args.background}"
+            "--epochs and --batch-size must be >= 1, --lr > 0, --margin in [0, 1], --background >= 0, --size >= 16; got "
+            f"{args.epochs}, {args.batch_size}, {args.lr}, {args.margin}, {args.background}, {args.size}"
         )
     data = load_crop_data(args.data, args)
     train_part = data.splits["train"]
@@ -277,7 +281,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     mean = raw.mean(dim=(0, 2, 3))
     std = raw.std(dim=(0, 2, 3)).clamp_min(1e-3)
     preprocess = {
-        "size": [SIZE, SIZE],
+        "size": [args.size, args.size],
         "channels": "rgb",
         "scale": 1.0 / 255.0,
         "mean": [round(float(v), 6) for v in mean],
@@ -289,7 +293,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     }
     val = data.splits.get("val")
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
-    model = build_model(len(data.classes))
+    model = build_model(len(data.classes), args.size)
     fitted = fit_image_classifier(
         torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed,
