@@ -23,6 +23,7 @@ are not taught (nor counted as misses by ``robot eval detector``).
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import sys
 from pathlib import Path
@@ -99,11 +100,14 @@ def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple
 def load_split(data: Path, split: str, classes: list[str], limit: int | None = None,
                size: tuple[int, int] = INPUT_SIZE) -> dict[str, Any]:
     """Every frame of ``split`` as preprocessed uint8 images (N, H, W, 3 RGB at ``size``) with
-    its boxes scaled to the input."""
+    its boxes scaled to the input. The images go straight into one preallocated array (a list
+    of frames stacked at the end would hold them twice: 18 GB for sim-v6's 59500 at 256x192)."""
     from robot.learn.dataset import open_dataset
 
-    images, boxes, cls, ignore, paths = [], [], [], [], []
-    for rec in open_dataset(data).frames(split):
+    records = list(itertools.islice(open_dataset(data).frames(split), limit))
+    images = np.empty((len(records), size[1], size[0], 3), np.uint8)
+    boxes, cls, ignore, paths = [], [], [], []
+    for i, rec in enumerate(records):
         path = rec.rgb_path
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
@@ -111,15 +115,12 @@ def load_split(data: Path, split: str, classes: list[str], limit: int | None = N
         b, c, ig = gt_objects(rec.raw, classes, str(rec.episode / "index.jsonl"))
         scale = np.array([size[0] / bgr.shape[1], size[1] / bgr.shape[0]] * 2, np.float32)
         tensor = preprocess(bgr, size)[0]
-        images.append(np.round(tensor.transpose(1, 2, 0) * 255).astype(np.uint8))
+        images[i] = np.round(tensor.transpose(1, 2, 0) * 255).astype(np.uint8)
         boxes.append(b * scale)
         cls.append(c)
         ignore.append(ig)
         paths.append(path)
-        if limit is not None and len(images) >= limit:
-            break
-    return {"images": np.stack(images) if images else np.zeros((0, size[1], size[0], 3), np.uint8),
-            "boxes": boxes, "classes": cls, "ignore": ignore, "paths": paths}
+    return {"images": images, "boxes": boxes, "classes": cls, "ignore": ignore, "paths": paths}
 
 
 # -- the network --------------------------------------------------------------------------------
@@ -325,7 +326,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     if not classes:
         raise UsageError(f"{args.data}/dataset.json: `obstacle_classes` must list the detector's classes; got {classes!r}")
     train_set = load_split(args.data, "train", classes, args.limit, size)
-    val_set = load_split(args.data, "val", classes, args.limit, size)
+    val_frames = sum(1 for _ in itertools.islice(open_dataset(args.data).frames("val"), args.limit))  # scored from disk at the end
     if len(train_set["images"]) < 2:
         raise UsageError(f"{args.data}: the train split has {len(train_set['images'])} frames; the detector needs at least 2")
     seed_everything(args.seed, args.threads)
@@ -392,7 +393,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     inputs, outputs = onnx_specs(args.out)
     card = ModelCard("detector", "detect", inputs, outputs, preprocess=preprocess_card, classes=tuple(classes))
     metrics: dict[str, Any] = {"train_loss_last": history[-1]}
-    if len(val_set["images"]):
+    if val_frames:
         val = score_split(Detector(OnnxModel(args.out, threads=1, card=card)), args.data, "val", classes, limit=args.limit)
         metrics["val"] = {k: val[k] for k in ("map50", "map50_95", "precision", "recall")}
     test = score_split(Detector(OnnxModel(args.out, threads=1, card=card)), args.data, "test", classes, limit=args.limit)
@@ -405,7 +406,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         preprocess=preprocess_card,
         classes=classes,
         dataset={"path": str(args.data), "format": meta.get("format"), "hash": meta.get("hash") or index_hash(Path(args.data)),
-                 "splits": meta.get("splits", {}), "frames": {"train": len(train_set["images"]), "val": len(val_set["images"])},
+                 "splits": meta.get("splits", {}), "frames": {"train": len(train_set["images"]), "val": val_frames},
                  "ignored": f"boxes with a side < {MIN_SIDE_PX} px", "limit": args.limit},
         training={"epochs": args.epochs, "batch": args.batch, "optimiser": "AdamW (weight decay 5e-4)", "lr": args.lr,
                   "schedule": "one-cycle", "loss": "focal (classes) + centre-ness-weighted GIoU (boxes) + BCE (centre-ness)",
