@@ -236,6 +236,21 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
     return CropData(folder.classes, {"train": folder_crops(folder, kept, args.size), "held-out": folder_crops(folder, held, args.size)}, dataset, "held-out")
 
 
+def channel_mean_std(images: np.ndarray, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and (sample) standard deviation of (N, H, W, C) uint8 images scaled to
+    [0, 1], accumulated in float64 a chunk at a time (no float copy of the whole set)."""
+    total = np.zeros(images.shape[-1])
+    squares = np.zeros(images.shape[-1])
+    for start in range(0, len(images), chunk):
+        x = images[start : start + chunk].astype(np.float64) / 255.0
+        total += x.sum(axis=(0, 1, 2))
+        squares += np.square(x).sum(axis=(0, 1, 2))
+    n = max(1, images.size // images.shape[-1])
+    mean = total / n
+    var = np.maximum(squares / n - np.square(mean), 0.0) * n / max(1, n - 1)
+    return mean, np.sqrt(var)
+
+
 def _counts(part: Crops, classes: tuple[str, ...]) -> dict[str, int]:
     return {c: int(np.sum(part.labels == i)) for i, c in enumerate(classes)}
 
@@ -277,9 +292,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         )
     data = load_crop_data(args.data, args)
     train_part = data.splits["train"]
-    raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2).float() / 255.0
-    mean = raw.mean(dim=(0, 2, 3))
-    std = raw.std(dim=(0, 2, 3)).clamp_min(1e-3)
+    # the crops stay uint8 (a view, NCHW) and each batch is made float in `prepare`: a float copy
+    # of every crop is 4 bytes a value (sim-v6's 280 k crops at 64 px: 14 GB)
+    raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2)
+    mean_np, std_np = channel_mean_std(train_part.images)
+    mean, std = torch.from_numpy(mean_np).float(), torch.from_numpy(std_np).float().clamp_min(1e-3)
     preprocess = {
         "size": [args.size, args.size],
         "channels": "rgb",
@@ -297,7 +314,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     fitted = fit_image_classifier(
         torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-        prepare=lambda x, generator: (flip_and_gain(torch, x, generator) - m) / s,
+        prepare=lambda x, generator: (flip_and_gain(torch, x.float() / 255.0, generator) - m) / s,
         val_x=torch.from_numpy(classifier_input(list(val.images), preprocess)) if val is not None else None,
         val_labels=val.labels if val is not None else None, tag="classifier",
     )

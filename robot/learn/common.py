@@ -103,8 +103,9 @@ def fit_image_classifier(
 ) -> dict[str, Any]:
     """The training loop the image classifiers share (``place``, ``classifier``).
 
-    ``images`` (N, 3, H, W) float in [0, 1] and ``labels`` (N,) int64; ``prepare(x, generator)``
-    turns a batch into the network's input (augmentation, then normalisation). Adam at ``lr``
+    ``images`` (N, 3, H, W), float in [0, 1] or uint8, and ``labels`` (N,) int64;
+    ``prepare(x, generator)`` turns a batch into the network's input (scaling to float if the
+    images are uint8, augmentation, then normalisation). Adam at ``lr``
     decayed to 0 over the epochs (cosine, one step per epoch), cross-entropy weighted by class
     ``n / (classes x n_class)`` (the classes are unbalanced and the targets are per class), and
     the epoch with the best ``val`` balanced accuracy (the mean of the per-class recalls over the
