@@ -92,6 +92,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     data = args.data if args.data is not None else Path(card.dataset.get("path", ""))
     if args.data is None and not data.is_dir():
         raise UsageError(f"`robot eval classifier` needs --data DIR (the card's dataset {str(data)!r} is not here)")
+    size = int(card.preprocess["size"][0])
     if is_rendered_dataset(data):
         meta = read_meta(data)
         unknown = [c for c in meta.get("obstacle_classes") or () if c not in card.classes]
@@ -100,7 +101,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
         selection = card.dataset.get("selection", {})
         part = rendered_crops(
             data, "test", meta, card.classes,
-            size=int(card.preprocess["size"][0]),
+            size=size,
             margin=float(card.preprocess.get("margin", 0.15)),
             min_box=int(selection.get("min_box_px", 8)),
             min_pixels=int(selection.get("min_pixels", 60)),
@@ -113,7 +114,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     else:
         folder = open_class_folder(data)
         indices, split, remap = scored_selection(folder, card, data, path)
-        part = folder_crops(folder, indices, int(card.preprocess["size"][0]))
+        part = folder_crops(folder, indices, size)
         part.labels = remap[part.labels]
     if not len(part):
         raise UsageError(f"--data {data}: no crops to score")

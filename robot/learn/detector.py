@@ -321,12 +321,15 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     plan = parse_progressive(args.progressive, size, args.epochs)
     from robot.learn.dataset import index_hash, open_dataset
 
-    meta = open_dataset(args.data).meta
+    dataset = open_dataset(args.data)
+    meta = dataset.meta
     classes = list(meta.get("obstacle_classes") or [])
     if not classes:
         raise UsageError(f"{args.data}/dataset.json: `obstacle_classes` must list the detector's classes; got {classes!r}")
     train_set = load_split(args.data, "train", classes, args.limit, size)
-    val_frames = sum(1 for _ in itertools.islice(open_dataset(args.data).frames("val"), args.limit))  # scored from disk at the end
+    val_frames = dataset.count("val")  # scored from disk at the end, not loaded
+    if args.limit is not None:
+        val_frames = min(val_frames, args.limit)
     if len(train_set["images"]) < 2:
         raise UsageError(f"{args.data}: the train split has {len(train_set['images'])} frames; the detector needs at least 2")
     seed_everything(args.seed, args.threads)
