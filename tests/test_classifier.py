@@ -258,7 +258,7 @@ def test_train_refuses_stdout_redirected_onto_its_own_card(tmp_path: Path) -> No
 
 
 def test_channel_mean_std_matches_numpy_on_the_whole_set() -> None:
-    from robot.learn.classifier import channel_mean_std
+    from robot.learn.common import channel_mean_std
 
     images = np.random.default_rng(3).integers(0, 256, (37, 9, 7, 3), dtype=np.uint8)
     mean, std = channel_mean_std(images, chunk=5)  # several chunks, the last one short

@@ -236,21 +236,6 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
     return CropData(folder.classes, {"train": folder_crops(folder, kept, args.size), "held-out": folder_crops(folder, held, args.size)}, dataset, "held-out")
 
 
-def channel_mean_std(images: np.ndarray, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel mean and (sample) standard deviation of (N, H, W, C) uint8 images scaled to
-    [0, 1], accumulated in float64 a chunk at a time (no float copy of the whole set)."""
-    total = np.zeros(images.shape[-1])
-    squares = np.zeros(images.shape[-1])
-    for start in range(0, len(images), chunk):
-        x = images[start : start + chunk].astype(np.float64) / 255.0
-        total += x.sum(axis=(0, 1, 2))
-        squares += np.square(x).sum(axis=(0, 1, 2))
-    n = max(1, images.size // images.shape[-1])
-    mean = total / n
-    var = np.maximum(squares / n - np.square(mean), 0.0) * n / max(1, n - 1)
-    return mean, np.sqrt(var)
-
-
 def _counts(part: Crops, classes: tuple[str, ...]) -> dict[str, int]:
     return {c: int(np.sum(part.labels == i)) for i, c in enumerate(classes)}
 
@@ -276,6 +261,7 @@ def build_model(classes: int, size: int = SIZE) -> Any:
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
         FLIP_AND_GAIN,
+        channel_mean_std,
         finish_image_classifier,
         fit_image_classifier,
         flip_and_gain,

@@ -81,6 +81,21 @@ def flip_and_gain(torch: Any, x: Any, generator: Any) -> Any:
     return (x * gain).clamp(0.0, 1.0)
 
 
+def channel_mean_std(images: np.ndarray, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and (sample) standard deviation of (N, H, W, C) uint8 images scaled to
+    [0, 1], accumulated in float64 a chunk at a time (no float copy of the whole set)."""
+    total = np.zeros(images.shape[-1])
+    squares = np.zeros(images.shape[-1])
+    for start in range(0, len(images), chunk):
+        x = images[start : start + chunk].astype(np.float64) / 255.0
+        total += x.sum(axis=(0, 1, 2))
+        squares += np.square(x).sum(axis=(0, 1, 2))
+    n = max(1, images.size // images.shape[-1])
+    mean = total / n
+    var = np.maximum(squares / n - np.square(mean), 0.0) * n / max(1, n - 1)
+    return mean, np.sqrt(var)
+
+
 def count_parameters(model: Any) -> int:
     return int(sum(p.numel() for p in model.parameters()))
 

@@ -225,6 +225,7 @@ def build_model(classes: int) -> Any:
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
         FLIP_AND_GAIN,
+        channel_mean_std,
         finish_image_classifier,
         fit_image_classifier,
         flip_and_gain,
@@ -242,12 +243,14 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     size = tuple(args.size)
     data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every, key=args.classes)
     train_part = data.splits["train"]
-    raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2).float() / 255.0
+    # the frames stay uint8 (a view, NCHW) and each batch is made float in `prepare`, as the
+    # classifier's crops
+    raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2)
     if args.normalise == "image":
         mean, std = torch.zeros(3), torch.ones(3)
     else:
-        mean = raw.mean(dim=(0, 2, 3))
-        std = raw.std(dim=(0, 2, 3)).clamp_min(1e-3)
+        mean_np, std_np = channel_mean_std(train_part.images)
+        mean, std = torch.from_numpy(mean_np).float(), torch.from_numpy(std_np).float().clamp_min(1e-3)
     preprocess = {
         "size": list(size),
         "channels": "rgb",
@@ -262,7 +265,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
 
     def prepare(x: Any, generator: Any) -> Any:
-        x = flip_and_gain(torch, x, generator)
+        x = flip_and_gain(torch, x.float() / 255.0, generator)
         if args.normalise == "image":
             x = (x - x.mean(dim=(2, 3), keepdim=True)) / x.std(dim=(2, 3), keepdim=True, correction=0).clamp_min(1e-3)
         return (x - m) / s
