@@ -27,13 +27,16 @@ import itertools
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from robot.errors import UsageError
 from robot.perception.detector import IOU_THRESHOLD, SCORE_THRESHOLD, preprocess
+
+if TYPE_CHECKING:
+    from robot.learn.dataset import Dataset
 
 #: the network's input (width, height) unless ``--size`` says otherwise
 INPUT_SIZE = (192, 144)
@@ -97,14 +100,12 @@ def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple
     return (np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(cls, np.int64), np.asarray(ignore, bool))
 
 
-def load_split(data: Path, split: str, classes: list[str], limit: int | None = None,
+def load_split(dataset: Dataset, split: str, classes: list[str], limit: int | None = None,
                size: tuple[int, int] = INPUT_SIZE) -> dict[str, Any]:
     """Every frame of ``split`` as preprocessed uint8 images (N, H, W, 3 RGB at ``size``) with
     its boxes scaled to the input. The images go straight into one preallocated array (a list
     of frames stacked at the end would hold them twice: 18 GB for sim-v6's 59500 at 256x192)."""
-    from robot.learn.dataset import open_dataset
-
-    records = list(itertools.islice(open_dataset(data).frames(split), limit))
+    records = list(itertools.islice(dataset.frames(split), limit))
     images = np.empty((len(records), size[1], size[0], 3), np.uint8)
     boxes, cls, ignore, paths = [], [], [], []
     for i, rec in enumerate(records):
@@ -326,7 +327,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     classes = list(meta.get("obstacle_classes") or [])
     if not classes:
         raise UsageError(f"{args.data}/dataset.json: `obstacle_classes` must list the detector's classes; got {classes!r}")
-    train_set = load_split(args.data, "train", classes, args.limit, size)
+    train_set = load_split(dataset, "train", classes, args.limit, size)
     val_frames = dataset.count("val")  # scored from disk at the end, not loaded
     if args.limit is not None:
         val_frames = min(val_frames, args.limit)
