@@ -155,6 +155,55 @@ def test_assignment_gives_each_box_its_centre_cell_and_the_smaller_box_the_overl
     assert (index >= 0).sum() >= 3
 
 
+def test_the_stride_4_branch_takes_the_small_boxes_and_leaves_the_large_ones_at_stride_8() -> None:
+    from robot.learn.detector import (
+        SMALL_BOX_PX,
+        assign,
+        build_detector,
+        cell_strides,
+        grid_centres,
+    )
+
+    size = (192, 144)
+    centres = build_detector(2, size, (8, 4)).centres.numpy()
+    assert np.array_equal(centres, grid_centres(size, (8, 4)))
+    strides = cell_strides(size, (8, 4))
+    assert len(centres) == 24 * 18 + 48 * 36 and (strides[: 24 * 18] == 8).all() and (strides[24 * 18 :] == 4).all()
+    assert np.array_equal(centres[: 24 * 18], grid_centres(size))  # the stride-8 cells first, as without the branch
+    big = [0, 0, 100, 100]
+    small = [40, 40, 40 + SMALL_BOX_PX - 2, 50]
+    tiny = [150, 100, 153, 103]
+    index, label = assign(centres, np.array([big, small, tiny], np.float32), np.array([0, 1, 0]), size, (8, 4))
+    assert set(strides[index == 0]) == {8} and set(strides[index == 1]) == {4} and set(strides[index == 2]) == {4}
+    fine = lambda x, y: 24 * 18 + int(y // 4) * 48 + int(x // 4)  # noqa: E731
+    assert index[fine(151.5, 101.5)] == 2  # the tiny box still has its cell, at stride 4
+    assert (index == 1).sum() > 1 and label[index == 1].tolist() == [1] * int((index == 1).sum())
+
+
+def test_strides_are_checked_by_name() -> None:
+    from robot.learn.detector import parse_strides
+
+    assert parse_strides("8") == (8,) and parse_strides("8,4") == (8, 4)
+    for bad in ("4", "8,4,2", "x", "4,8"):
+        with pytest.raises(UsageError, match=r"`--strides` must be 8 or 8,4; got"):
+            parse_strides(bad)
+
+
+def test_the_stride_4_branch_trains_exports_and_loads(tmp_path: Path) -> None:
+    from robot.learn.detector import train
+    from robot.perception.detector import Detector
+
+    data = write_dataset(tmp_path / "d", frames=2)
+    out = tmp_path / "fine.onnx"
+    train(train_args(data, out, size="128x96", epochs=2, strides="8,4"))
+    card = read_card(out)
+    assert card.outputs[0].shape == ("batch", 16 * 12 + 32 * 24, 4) and card.preprocess["strides"] == [8, 4]
+    assert card.training["onnx_parity_max_abs"] <= 1e-4
+    frame = cv2.imread(str(next((data / "test").glob("*/rgb/000000.png"))))
+    boxes, _classes, _scores = Detector.load(out).detect_arrays(frame, score_threshold=0.0)
+    assert len(boxes) and boxes[:, 2].max() <= 320 * 1.5
+
+
 def test_detector_trains_exports_and_scores_through_onnxruntime(tmp_path: Path) -> None:
     from robot.eval.detector import evaluate, format_result
     from robot.learn.detector import train

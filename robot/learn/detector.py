@@ -5,10 +5,13 @@ is the camera frame resized to 192 x 144 by default (``--size``; RGB, [0, 1]); a
 five Ghost bottlenecks with depthwise stride-2 convolutions and squeeze-excitation) reaches
 stride 16, a global-context term is added there, and a one-step FPN brings it back to
 stride 8, where one anchor-free head (FCOS-style) predicts per cell the class logits, the
-centre-ness and the distances to the box's four sides. The graph itself decodes them to boxes
-in input pixels (``boxes``: batch x 432 x 4) and scores (``scores``: batch x 432 x classes,
-sqrt(sigmoid(class) * sigmoid(centre-ness))); the runtime (:mod:`robot.perception.detector`)
-thresholds and runs NMS.
+centre-ness and the distances to the box's four sides. ``--strides 8,4`` adds a second FPN step
+onto the backbone's stride-4 features with its own head for the small boxes (longer side under
+``SMALL_BOX_PX`` input pixels; the larger ones stay at stride 8, FCOS's assignment by size).
+The graph itself decodes them to boxes in input pixels (``boxes``: batch x cells x 4, 432
+cells at 192x144 and stride 8, the stride-4 cells after the stride-8 ones) and scores
+(``scores``: batch x cells x classes, sqrt(sigmoid(class) * sigmoid(centre-ness))); the
+runtime (:mod:`robot.perception.detector`) thresholds and runs NMS.
 
 Targets: a cell is positive for a box when its centre lies inside the box and within 1.5
 cells of the box's centre (the cell holding the centre always is); a cell claimed by two boxes
@@ -41,6 +44,11 @@ if TYPE_CHECKING:
 #: the network's input (width, height) unless ``--size`` says otherwise
 INPUT_SIZE = (192, 144)
 STRIDE = 8
+#: ``--strides``: the head's scales, the stride-8 one always; 4 adds the small-box branch
+STRIDE_CHOICES: tuple[tuple[int, ...], ...] = ((8,), (8, 4))
+#: with the stride-4 branch, a box whose longer side is under this (input pixels) is taught
+#: there, the others at stride 8
+SMALL_BOX_PX = 32.0
 #: an object box with a side below this (camera pixels) is neither taught nor scored (an
 #: "ignore" region in the COCO sense); the renderer already drops objects under 20 pixels
 MIN_SIDE_PX = 6.0
@@ -78,11 +86,32 @@ def parse_progressive(text: str | None, size: tuple[int, int], epochs: int) -> l
     return plan + [size] * (epochs - len(plan))
 
 
-def grid_centres(size: tuple[int, int]) -> np.ndarray:
-    """The head's cell centres (cells, 2) x y in input pixels, row by row."""
-    w, h = size[0] // STRIDE, size[1] // STRIDE
-    ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    return (np.stack([xs, ys], -1).reshape(-1, 2) * STRIDE + STRIDE / 2).astype(np.float32)
+def parse_strides(text: str) -> tuple[int, ...]:
+    """``--strides 8`` (one head) or ``8,4`` (plus the stride-4 branch for small boxes)."""
+    try:
+        strides = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        strides = ()
+    if strides not in STRIDE_CHOICES:
+        allowed = " or ".join(",".join(map(str, c)) for c in STRIDE_CHOICES)
+        raise UsageError(f"`--strides` must be {allowed}; got {text!r}")
+    return strides
+
+
+def grid_centres(size: tuple[int, int], strides: tuple[int, ...] = (STRIDE,)) -> np.ndarray:
+    """The head's cell centres (cells, 2) x y in input pixels, row by row, one level after
+    the other in the order of ``strides``."""
+    levels = []
+    for s in strides:
+        w, h = size[0] // s, size[1] // s
+        ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+        levels.append(np.stack([xs, ys], -1).reshape(-1, 2) * s + s / 2)
+    return np.concatenate(levels).astype(np.float32)
+
+
+def cell_strides(size: tuple[int, int], strides: tuple[int, ...] = (STRIDE,)) -> np.ndarray:
+    """Per cell of :func:`grid_centres` its level's stride (cells,)."""
+    return np.concatenate([np.full((size[0] // s) * (size[1] // s), s, np.float32) for s in strides])
 
 
 def gt_objects(record: dict[str, Any], classes: list[str], source: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -127,7 +156,7 @@ def load_split(dataset: Dataset, split: str, classes: list[str], limit: int | No
 # -- the network --------------------------------------------------------------------------------
 
 
-def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE) -> Any:
+def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE, strides: tuple[int, ...] = (STRIDE,)) -> Any:
     import torch
     from torch import nn
     from torch.nn import functional as F
@@ -196,17 +225,34 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE) -> Any:
             self.reg = nn.Conv2d(64, 4, 1)
             self.ctr = nn.Conv2d(64, 1, 1)
             nn.init.constant_(self.cls.bias, -math.log(99.0))  # prior 0.01 (focal loss)
-            self.register_buffer("centres", torch.from_numpy(grid_centres(size)))
+            self.fine = 4 in strides
+            if self.fine:  # the stride-4 branch: the stride-8 features brought onto c3's first stage
+                self.lat2 = conv_bn(32, 32, 1)
+                self.down = conv_bn(64, 32, 1)
+                self.fuse2 = nn.Sequential(conv_bn(32, 32, 3, groups=32), conv_bn(32, 32, 1),
+                                           conv_bn(32, 32, 3, groups=32), conv_bn(32, 32, 1))
+                self.cls2 = nn.Conv2d(32, num_classes, 1)
+                self.reg2 = nn.Conv2d(32, 4, 1)
+                self.ctr2 = nn.Conv2d(32, 1, 1)
+                nn.init.constant_(self.cls2.bias, -math.log(99.0))
+            self.register_buffer("centres", torch.from_numpy(grid_centres(size, strides)))
 
         def raw(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            c3 = self.c3(self.stem(x))
+            c2 = self.c3[1](self.c3[0](self.stem(x)))  # stride 4, 32 channels
+            c3 = self.c3[2](c2)
             c4 = self.c4(c3)
             c4 = c4 + self.context(F.adaptive_avg_pool2d(c4, 1))
             p3 = self.lat3(c3) + F.interpolate(self.lat4(c4), size=c3.shape[-2:], mode="nearest")
             f = self.fuse(p3)
             flat = lambda t: t.flatten(2).transpose(1, 2)  # noqa: E731 -- (N, C, H, W) -> (N, HW, C)
-            ltrb = F.softplus(flat(self.reg(f))) * STRIDE
-            return flat(self.cls(f)), ltrb, flat(self.ctr(f))[..., 0]
+            cls, ltrb, ctr = flat(self.cls(f)), F.softplus(flat(self.reg(f))) * STRIDE, flat(self.ctr(f))[..., 0]
+            if self.fine:
+                p2 = self.lat2(c2) + F.interpolate(self.down(f), size=c2.shape[-2:], mode="nearest")
+                f2 = self.fuse2(p2)
+                cls = torch.cat([cls, flat(self.cls2(f2))], 1)
+                ltrb = torch.cat([ltrb, F.softplus(flat(self.reg2(f2))) * 4], 1)
+                ctr = torch.cat([ctr, flat(self.ctr2(f2))[..., 0]], 1)
+            return cls, ltrb, ctr
 
         def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             cls, ltrb, ctr = self.raw(x)
@@ -220,23 +266,31 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE) -> Any:
 
 
 def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
-           size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Per cell (``centres`` of the ``size`` input's grid) the index of the box it learns (-1:
-    background) and its class (-1)."""
+           size: tuple[int, int], strides: tuple[int, ...] = (STRIDE,)) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell (``centres`` of the ``size`` input's grid, :func:`grid_centres`) the index of
+    the box it learns (-1: background) and its class (-1). With two levels each box is taught
+    at one: stride 4 if its longer side is under ``SMALL_BOX_PX``, else stride 8."""
     n = len(centres)
     if not len(boxes):
         return np.full(n, -1), np.full(n, -1)
+    longest = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    box_stride = np.where(longest < SMALL_BOX_PX, min(strides), max(strides)).astype(np.float32)
+    per_cell = cell_strides(size, strides)[:, None]
     cx, cy = centres[:, 0:1], centres[:, 1:2]
     bx, by = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
     inside = (cx > boxes[:, 0]) & (cx < boxes[:, 2]) & (cy > boxes[:, 1]) & (cy < boxes[:, 3])
-    r = CENTRE_RADIUS * STRIDE
+    r = CENTRE_RADIUS * per_cell
     near = (np.abs(cx - bx) < r) & (np.abs(cy - by) < r)
-    positive = inside & near
-    # the cell holding the box's centre always learns it (tiny boxes)
-    w = size[0] // STRIDE
-    col = np.clip((bx // STRIDE).astype(int), 0, w - 1)
-    row = np.clip((by // STRIDE).astype(int), 0, size[1] // STRIDE - 1)
-    positive[row * w + col, np.arange(len(boxes))] = True
+    positive = inside & near & (per_cell == box_stride[None, :])
+    # the cell holding the box's centre, at the box's level, always learns it (tiny boxes)
+    offset = 0
+    for s in strides:
+        w, h = size[0] // s, size[1] // s
+        mine = np.flatnonzero(box_stride == s)
+        col = np.clip((bx[mine] // s).astype(int), 0, w - 1)
+        row = np.clip((by[mine] // s).astype(int), 0, h - 1)
+        positive[offset + row * w + col, mine] = True
+        offset += w * h
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     cost = np.where(positive, area[None, :], np.inf)
     best = np.argmin(cost, axis=1)
@@ -251,6 +305,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="use at most this many frames per split (quick runs)")
     parser.add_argument("--size", default=f"{INPUT_SIZE[0]}x{INPUT_SIZE[1]}",
                         help=f"network input WxH, multiples of 16 (default {INPUT_SIZE[0]}x{INPUT_SIZE[1]})")
+    parser.add_argument("--strides", default="8", help="the head's scales: 8 (default) or 8,4 (a stride-4 branch "
+                        f"for boxes under {SMALL_BOX_PX:g} px on their longer side)")
     parser.add_argument("--progressive", default=None, metavar="WxH:N[,WxH:N]",
                         help="progressive resizing: the first N epochs at the smaller input WxH, then --size "
                              "(e.g. 192x144:4,256x192:2)")
@@ -258,7 +314,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], classes: list[np.ndarray],
                    ignore: list[np.ndarray], flips: np.ndarray, num_classes: int,
-                   size: tuple[int, int]) -> tuple[Any, Any, Any]:
+                   size: tuple[int, int], strides: tuple[int, ...] = (STRIDE,)) -> tuple[Any, Any, Any]:
     """Class targets (B, A, C), box targets (B, A, 4) and the positive mask (B, A)."""
     cls_t = np.zeros((len(boxes), len(centres), num_classes), np.float32)
     box_t = np.zeros((len(boxes), len(centres), 4), np.float32)
@@ -267,7 +323,7 @@ def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], cla
         b, c = b[~ig], c[~ig]
         if flips[i]:
             b = np.column_stack([size[0] - b[:, 2], b[:, 1], size[0] - b[:, 0], b[:, 3]])
-        index, label = assign(centres, b, c, size)
+        index, label = assign(centres, b, c, size, strides)
         mask = index >= 0
         pos[i] = mask
         cls_t[i, mask, label[mask]] = 1.0
@@ -320,6 +376,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError(f"{flag} must be at least 1; got {value}")
     size = parse_size(args.size)
     plan = parse_progressive(args.progressive, size, args.epochs)
+    strides = parse_strides(args.strides)
     from robot.learn.dataset import index_hash, open_dataset
 
     dataset = open_dataset(args.data)
@@ -334,7 +391,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     if len(train_set["images"]) < 2:
         raise UsageError(f"{args.data}: the train split has {len(train_set['images'])} frames; the detector needs at least 2")
     seed_everything(args.seed, args.threads)
-    model = build_detector(len(classes), size)
+    model = build_detector(len(classes), size, strides)
     # NHWC halves the time of PyTorch's CPU depthwise convolutions (measured: 1.45 -> 0.74 s per
     # batch of 32 at 256x192 on one thread); the export goes back to the default layout
     model = model.to(memory_format=torch.channels_last)
@@ -345,7 +402,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     history = []
     for _epoch, epoch_size in enumerate(plan):
         model.train()
-        centres_np = grid_centres(epoch_size)
+        centres_np = grid_centres(epoch_size, strides)
         centres_t = torch.from_numpy(centres_np)
         box_scale = np.array([epoch_size[0] / size[0], epoch_size[1] / size[1]] * 2, np.float32)
         order = rng.permutation(len(train_set["images"]))
@@ -360,7 +417,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0  # NHWC in memory
             cls_t, box_t, pos = _batch_targets(
                 torch, centres_np, [train_set["boxes"][i] * box_scale for i in idx], [train_set["classes"][i] for i in idx],
-                [train_set["ignore"][i] for i in idx], flips, len(classes), epoch_size)
+                [train_set["ignore"][i] for i in idx], flips, len(classes), epoch_size, strides)
             cls, ltrb, ctr = model.raw(x)
             n_pos = max(1.0, float(pos.sum()))
             loss = focal_loss(torch, cls, cls_t) / n_pos
@@ -391,7 +448,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.perception.detector import Detector
 
     preprocess_card = {"size": list(size), "channels": "rgb", "scale": 1 / 255, "mean": [0, 0, 0], "std": [1, 1, 1],
-                       "layout": "NCHW", "resize": "cv2.INTER_AREA from the BGR frame", "stride": STRIDE,
+                       "layout": "NCHW", "resize": "cv2.INTER_AREA from the BGR frame", "strides": list(strides),
                        "boxes": "x0 y0 x1 y1 in input pixels", "scores": "sqrt(sigmoid(class) * sigmoid(centre-ness))",
                        "score_threshold": SCORE_THRESHOLD, "nms_iou": IOU_THRESHOLD}
     inputs, outputs = onnx_specs(args.out)
@@ -416,7 +473,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                   "schedule": "one-cycle", "loss": "focal (classes) + centre-ness-weighted GIoU (boxes) + BCE (centre-ness)",
                   "augment": "horizontal flip", "onnx_parity_units": f"boxes / {box_units} px, scores",
                   "input_sizes": [f"{w}x{h}" for w, h in plan], "seed": args.seed, "loss_history": history,
-                  "architecture": "GhostNet backbone to stride 16 + global context, FPN to stride 8, FCOS-style head"},
+                  "architecture": "GhostNet backbone to stride 16 + global context, FPN to stride 8"
+                                  + (f" and 4 (boxes under {SMALL_BOX_PX:g} px there)" if 4 in strides else "")
+                                  + ", FCOS-style head per stride"},
         parameters=count_parameters(model),
         metrics=metrics,
         parity_max_abs=worst,
