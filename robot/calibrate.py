@@ -42,6 +42,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
+import tomlkit
+
 from robot.config import RobotConfig, load_config
 from robot.errors import ConfigError, RobotError, UsageError
 
@@ -51,7 +53,6 @@ CALIBRATION_HEADER = (
     "# Calibration written by `robot calibrate`; load it after the robot's config\n"
     "# (later files override earlier ones). Rewritten by each calibration: comments are not kept.\n"
 )
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
 def robot_key_bounds(key: str) -> tuple[float, float]:
@@ -62,40 +63,22 @@ def robot_key_bounds(key: str) -> tuple[float, float]:
     raise KeyError(key)
 
 
-def _toml_key(key: str) -> str:
-    return key if _BARE_KEY.match(key) else json.dumps(key)
+def _check_finite(value: Any, where: str) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{where}: {value!r} is not a finite number")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(value, list | tuple):
+        for v in value:
+            _check_finite(v, where)
 
 
-def _toml_value(value: Any, where: str) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ValueError(f"{where}: {value!r} is not a finite number")
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value, ensure_ascii=False)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v, where) for v in value) + "]"
-    raise ValueError(f"{where}: cannot write {type(value).__name__} values to TOML")
-
-
-def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
-    """TOML text for tables of scalars and lists (what the config and the readings files hold)."""
-    lines = []
-    tables = []
-    for key, value in data.items():
-        if isinstance(value, dict):
-            tables.append((key, value))
-        else:
-            lines.append(f"{_toml_key(key)} = {_toml_value(value, prefix + key)}")
-    out = "\n".join(lines) + ("\n" if lines else "")
-    for key, table in tables:
-        name = f"{prefix}{_toml_key(key)}"
-        out += ("\n" if out else "") + f"[{name}]\n" + dump_toml(table, f"{name}.")
-    return out
+def dump_toml(data: dict[str, Any]) -> str:
+    """TOML text for tables of scalars and lists (what the config and the readings files hold),
+    written by tomlkit; a non-finite number is refused with its key."""
+    _check_finite(data, "")
+    return tomlkit.dumps(data)
 
 
 def update_calibration_file(path: str | Path, robot_keys: dict[str, Any]) -> Path:

@@ -121,6 +121,8 @@ def test_dump_toml_round_trips_what_the_config_holds():
 
     data = {"robot": {"a": 1, "b": 0.25, "c": "x \"y\"", "d": [1, 2], "e": True, "f": 1e-7}, "path": {"hsv_low": [1, 2, 3]}}
     assert tomllib.loads(cal.dump_toml(data)) == data
+    with pytest.raises(ValueError, match=r"robot\.gain: nan is not a finite number"):
+        cal.dump_toml({"robot": {"gain": float("nan")}})
 
 
 # -- camera: rendered chessboards -------------------------------------------------------------------

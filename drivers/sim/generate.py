@@ -29,13 +29,13 @@ so every seed gives a valid world.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import tomlkit
 
 from drivers.sim.world import (
     ROOM_KIND_PALETTES,
@@ -589,24 +589,6 @@ def _candidate(seed: int, rng: np.random.Generator) -> dict[str, Any]:
     return data
 
 
-def _value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    return "[" + ", ".join(_value(x) for x in v) + "]"
-
-
 def world_toml(data: dict[str, Any]) -> str:
-    """World data (tables, arrays of tables, scalars and lists) as TOML text."""
-    lines = [f"{k} = {_value(v)}" for k, v in data.items() if not isinstance(v, dict | list) or
-             (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
-    for key, value in data.items():
-        if isinstance(value, dict):
-            lines += ["", f"[{key}]", *(f"{k} = {_value(v)}" for k, v in value.items())]
-        elif isinstance(value, list) and value and isinstance(value[0], dict):
-            for table in value:
-                lines += ["", f"[[{key}]]", *(f"{k} = {_value(v)}" for k, v in table.items())]
-    return "\n".join(lines) + "\n"
+    """World data (tables, arrays of tables, scalars and lists) as TOML text (tomlkit)."""
+    return tomlkit.dumps(data)
