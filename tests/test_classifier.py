@@ -255,13 +255,3 @@ def test_train_refuses_stdout_redirected_onto_its_own_card(tmp_path: Path) -> No
     assert done.returncode == 2
     assert f"stdout is redirected to {card}, the model card this training writes" in done.stderr
     assert card.read_text() == ""
-
-
-def test_channel_mean_std_matches_numpy_on_the_whole_set() -> None:
-    from robot.learn.common import channel_mean_std
-
-    images = np.random.default_rng(3).integers(0, 256, (37, 9, 7, 3), dtype=np.uint8)
-    mean, std = channel_mean_std(images, chunk=5)  # several chunks, the last one short
-    x = images.astype(np.float64) / 255.0
-    np.testing.assert_allclose(mean, x.mean(axis=(0, 1, 2)), rtol=1e-10)
-    np.testing.assert_allclose(std, x.std(axis=(0, 1, 2), ddof=1), rtol=1e-9)

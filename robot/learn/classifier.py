@@ -281,8 +281,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     # the crops stay uint8 (a view, NCHW) and each batch is made float in `prepare`: a float copy
     # of every crop is 4 bytes a value (sim-v6's 280 k crops at 64 px: 14 GB)
     raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2)
-    mean_np, std_np = channel_mean_std(train_part.images)
-    mean, std = torch.from_numpy(mean_np).float(), torch.from_numpy(std_np).float().clamp_min(1e-3)
+    mean, std = (torch.from_numpy(v).float() for v in channel_mean_std(train_part.images))
     preprocess = {
         "size": [args.size, args.size],
         "channels": "rgb",

@@ -81,9 +81,10 @@ def flip_and_gain(torch: Any, x: Any, generator: Any) -> Any:
     return (x * gain).clamp(0.0, 1.0)
 
 
-def channel_mean_std(images: np.ndarray, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+def channel_mean_std(images: np.ndarray, chunk: int = 8192, floor: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
     """Per-channel mean and (sample) standard deviation of (N, H, W, C) uint8 images scaled to
-    [0, 1], accumulated in float64 a chunk at a time (no float copy of the whole set)."""
+    [0, 1], accumulated in float64 a chunk at a time (no float copy of the whole set). The
+    deviation is at least ``floor``: a constant channel is not divided by zero."""
     total = np.zeros(images.shape[-1])
     squares = np.zeros(images.shape[-1])
     for start in range(0, len(images), chunk):
@@ -93,7 +94,7 @@ def channel_mean_std(images: np.ndarray, chunk: int = 8192) -> tuple[np.ndarray,
     n = max(1, images.size // images.shape[-1])
     mean = total / n
     var = np.maximum(squares / n - np.square(mean), 0.0) * n / max(1, n - 1)
-    return mean, np.sqrt(var)
+    return mean, np.maximum(np.sqrt(var), floor)
 
 
 def count_parameters(model: Any) -> int:

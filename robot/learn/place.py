@@ -249,8 +249,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     if args.normalise == "image":
         mean, std = torch.zeros(3), torch.ones(3)
     else:
-        mean_np, std_np = channel_mean_std(train_part.images)
-        mean, std = torch.from_numpy(mean_np).float(), torch.from_numpy(std_np).float().clamp_min(1e-3)
+        mean, std = (torch.from_numpy(v).float() for v in channel_mean_std(train_part.images))
     preprocess = {
         "size": list(size),
         "channels": "rgb",
