@@ -126,7 +126,11 @@ def fit_image_classifier(
     ``n / (classes x n_class)`` (the classes are unbalanced and the targets are per class), and
     the epoch with the best ``val`` balanced accuracy (the mean of the per-class recalls over the
     classes present) is loaded back into ``model``. Returns what the card's ``training`` records.
+    Trains in NHWC memory (``channels_last``: measured 13 % faster a batch for ``place`` at
+    48x36, 30 % for the 48 px LeNet, one thread) and hands the model back in the default layout.
     """
+    nhwc = torch.channels_last
+    model.to(memory_format=nhwc)
     counts = torch.bincount(labels, minlength=len(classes)).float()
     weights = torch.where(counts > 0, counts.sum() / (len(classes) * counts.clamp_min(1)), torch.zeros_like(counts))
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
@@ -141,7 +145,7 @@ def fit_image_classifier(
         total, seen = 0.0, 0
         for start in range(0, len(order), batch_size):
             batch = order[start : start + batch_size]
-            loss = loss_fn(model(prepare(images[batch], generator)), labels[batch])
+            loss = loss_fn(model(prepare(images[batch], generator).contiguous(memory_format=nhwc)), labels[batch])
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -152,7 +156,8 @@ def fit_image_classifier(
         if val_x is not None and val_labels is not None and len(val_labels):
             model.eval()
             with torch.no_grad():
-                predicted = torch.cat([model(val_x[i : i + 256]).argmax(1) for i in range(0, len(val_x), 256)]).numpy()
+                predicted = torch.cat([model(val_x[i : i + 256].contiguous(memory_format=nhwc)).argmax(1)
+                                       for i in range(0, len(val_x), 256)]).numpy()
             row["val_accuracy"] = round(float(np.mean(predicted == val_labels)), 5)
             row["val_balanced_accuracy"] = round(balanced_accuracy(predicted, val_labels), 5)
             if best is None or row["val_balanced_accuracy"] > best[0]:
@@ -162,6 +167,7 @@ def fit_image_classifier(
               file=sys.stderr, flush=True)
     if best is not None:
         model.load_state_dict(best[2])
+    model.to(memory_format=torch.contiguous_format)
     return {
         "optimizer": "Adam",
         "lr": lr,
