@@ -207,6 +207,26 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE, strides
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             return self.body(x) + self.short(x)
 
+    class Head(nn.Module):
+        """One level of the FPN: two depthwise-separable 3x3 blocks, then per cell the class
+        logits, the distances to the box's four sides (softplus x ``stride``) and the centre-ness;
+        returns the fused features too (the next, finer level builds on them)."""
+
+        def __init__(self, ch: int, stride: int) -> None:
+            super().__init__()
+            self.fuse = nn.Sequential(conv_bn(ch, ch, 3, groups=ch), conv_bn(ch, ch, 1),
+                                      conv_bn(ch, ch, 3, groups=ch), conv_bn(ch, ch, 1))
+            self.cls = nn.Conv2d(ch, num_classes, 1)
+            self.reg = nn.Conv2d(ch, 4, 1)
+            self.ctr = nn.Conv2d(ch, 1, 1)
+            nn.init.constant_(self.cls.bias, -math.log(99.0))  # prior 0.01 (focal loss)
+            self.stride = stride
+
+        def forward(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+            f = self.fuse(p)
+            flat = lambda t: t.flatten(2).transpose(1, 2)  # noqa: E731 -- (N, C, H, W) -> (N, HW, C)
+            return f, flat(self.cls(f)), F.softplus(flat(self.reg(f))) * self.stride, flat(self.ctr(f))[..., 0]
+
     class GhostDetector(nn.Module):
         def __init__(self) -> None:
             super().__init__()
@@ -219,22 +239,11 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE, strides
             self.context = conv_bn(96, 96, 1)
             self.lat4 = conv_bn(96, 64, 1)
             self.lat3 = conv_bn(48, 64, 1)
-            self.fuse = nn.Sequential(conv_bn(64, 64, 3, groups=64), conv_bn(64, 64, 1),
-                                      conv_bn(64, 64, 3, groups=64), conv_bn(64, 64, 1))
-            self.cls = nn.Conv2d(64, num_classes, 1)
-            self.reg = nn.Conv2d(64, 4, 1)
-            self.ctr = nn.Conv2d(64, 1, 1)
-            nn.init.constant_(self.cls.bias, -math.log(99.0))  # prior 0.01 (focal loss)
-            self.fine = 4 in strides
-            if self.fine:  # the stride-4 branch: the stride-8 features brought onto c3's first stage
-                self.lat2 = conv_bn(32, 32, 1)
-                self.down = conv_bn(64, 32, 1)
-                self.fuse2 = nn.Sequential(conv_bn(32, 32, 3, groups=32), conv_bn(32, 32, 1),
-                                           conv_bn(32, 32, 3, groups=32), conv_bn(32, 32, 1))
-                self.cls2 = nn.Conv2d(32, num_classes, 1)
-                self.reg2 = nn.Conv2d(32, 4, 1)
-                self.ctr2 = nn.Conv2d(32, 1, 1)
-                nn.init.constant_(self.cls2.bias, -math.log(99.0))
+            self.head8 = Head(64, STRIDE)
+            # the stride-4 branch: the stride-8 features brought onto c3's first stage
+            self.lat2 = conv_bn(32, 32, 1) if 4 in strides else None
+            self.down = conv_bn(64, 32, 1) if 4 in strides else None
+            self.head4 = Head(32, 4) if 4 in strides else None
             self.register_buffer("centres", torch.from_numpy(grid_centres(size, strides)))
 
         def raw(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -243,15 +252,10 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE, strides
             c4 = self.c4(c3)
             c4 = c4 + self.context(F.adaptive_avg_pool2d(c4, 1))
             p3 = self.lat3(c3) + F.interpolate(self.lat4(c4), size=c3.shape[-2:], mode="nearest")
-            f = self.fuse(p3)
-            flat = lambda t: t.flatten(2).transpose(1, 2)  # noqa: E731 -- (N, C, H, W) -> (N, HW, C)
-            cls, ltrb, ctr = flat(self.cls(f)), F.softplus(flat(self.reg(f))) * STRIDE, flat(self.ctr(f))[..., 0]
-            if self.fine:
-                p2 = self.lat2(c2) + F.interpolate(self.down(f), size=c2.shape[-2:], mode="nearest")
-                f2 = self.fuse2(p2)
-                cls = torch.cat([cls, flat(self.cls2(f2))], 1)
-                ltrb = torch.cat([ltrb, F.softplus(flat(self.reg2(f2))) * 4], 1)
-                ctr = torch.cat([ctr, flat(self.ctr2(f2))[..., 0]], 1)
+            f, cls, ltrb, ctr = self.head8(p3)
+            if self.head4 is not None:
+                _, *fine = self.head4(self.lat2(c2) + F.interpolate(self.down(f), size=c2.shape[-2:], mode="nearest"))
+                cls, ltrb, ctr = (torch.cat([a, b], 1) for a, b in zip((cls, ltrb, ctr), fine, strict=True))
             return cls, ltrb, ctr
 
         def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
