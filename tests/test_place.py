@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -307,6 +308,34 @@ def test_reads_what_robot_dataset_writes(tmp_path: Path) -> None:
     assert loaded.splits["test"].images.shape == (3, 24, 32, 3)
     assert all(b in {"dim", "nominal", "bright"} for b in loaded.splits["test"].lighting)
     assert loaded.dataset["hash"] == meta["hash"]
+
+
+def test_view_tells_a_door_a_wall_and_open_room_ahead() -> None:
+    from drivers.sim.world import load_world
+    from robot.eval.place import view_of
+
+    atrium = load_world("atrium")  # Atrium is x 0-6, y 0-6; doors at (6.0, 3.6) east and (1.5, 6.0) north
+    assert view_of(atrium, "Atrium", (5.6, 3.6, 0.0), 0.07) == "door"  # 0.33 m to the east door
+    assert view_of(atrium, "Atrium", (5.6, 1.0, 0.0), 0.07) == "wall"  # the same distance, plain wall
+    assert view_of(atrium, "Atrium", (3.0, 3.0, 0.0), 0.07) == "open"
+    assert view_of(atrium, "Atrium", (1.5, 5.8, math.pi / 2), 0.07) == "door"  # north, into the lab
+    assert view_of(atrium, "Atrium", (1.5, 5.8, -math.pi / 2), 0.07) == "open"  # turned away from it
+    # the camera (7 cm ahead) already in the doorway: nothing of the room ahead
+    assert view_of(atrium, "Atrium", (5.97, 3.6, 0.0), 0.07) == "door"
+    assert view_of(atrium, "Atrium", (5.6, 3.6, 0.0), 0.07, near_m=0.2) == "open"
+
+
+def test_eval_scores_per_view_on_rendered_frames(tmp_path: Path) -> None:
+    from robot.eval import place
+    from tests.dataset_fixture import write_tiny_dataset
+
+    data = write_tiny_dataset(tmp_path / "rendered", frames_per_world=3)
+    views = place.rendered_views(data, "test")
+    assert len(views) == 3 and set(views) <= {"door", "wall", "open"}
+    truth = np.zeros(3, np.int64)
+    result = place.score(np.asarray([0, 1, 0]), truth, ("a", "b"), [None] * 3, views)
+    assert sum(r["frames"] for r in result["per_view"].values()) == 3
+    assert "per_view" not in place.score(np.zeros(3, np.int64), truth, ("a", "b"), [None] * 3)
 
 
 def test_per_image_normalisation_removes_the_light_level() -> None:

@@ -24,9 +24,11 @@ from robot.inference import MODELS_DIR, OnnxModel
 from robot.state import Frame
 
 
-def score(predicted: np.ndarray, truth: np.ndarray, classes: tuple[str, ...], lighting: list[str | None]) -> dict[str, Any]:
+def score(predicted: np.ndarray, truth: np.ndarray, classes: tuple[str, ...], lighting: list[str | None],
+          views: list[str | None] | None = None) -> dict[str, Any]:
     """accuracy, per_class (accuracy of the frames of each class), counts, the confusion matrix
-    (rows: true class, columns: predicted) and, when known, per_lighting."""
+    (rows: true class, columns: predicted) and, when known, per_lighting and per_view
+    (:func:`view_of`)."""
     n = len(classes)
     confusion = np.zeros((n, n), np.int64)
     np.add.at(confusion, (truth, predicted), 1)
@@ -38,17 +40,74 @@ def score(predicted: np.ndarray, truth: np.ndarray, classes: tuple[str, ...], li
         "counts": {c: int(totals[i]) for i, c in enumerate(classes)},
         "confusion": {"classes": list(classes), "rows_true_cols_predicted": confusion.tolist()},
     }
-    bins = sorted({b for b in lighting if b is not None})
-    if bins:
-        marks = np.asarray([b if b is not None else "" for b in lighting])
-        result["per_lighting"] = {
-            b: {"accuracy": round(float(np.mean(predicted[marks == b] == truth[marks == b])), 5), "frames": int(np.sum(marks == b))}
-            for b in bins
-        }
+    for key, groups in (("per_lighting", lighting), ("per_view", views)):
+        bins = sorted({b for b in groups or () if b is not None})
+        if bins:
+            marks = np.asarray([b if b is not None else "" for b in groups])
+            result[key] = {
+                b: {"accuracy": round(float(np.mean(predicted[marks == b] == truth[marks == b])), 5), "frames": int(np.sum(marks == b))}
+                for b in bins
+            }
     return result
 
 
-def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...]) -> dict[str, Any]:
+#: a frame whose view leaves its room less than this far ahead is ``door`` or ``wall`` in ``per_view``
+NEAR_M = 0.5
+
+
+def view_of(spec: Any, room_name: str, pose: tuple[float, float, float], camera_x_m: float, near_m: float = NEAR_M) -> str:
+    """What the camera faces along its axis: ``door`` when the axis leaves the robot's room
+    through a door less than ``near_m`` ahead (the frame shows mostly the next room while the
+    robot is in this one), ``wall`` when it meets the room's wall that close, else ``open``.
+
+    ``spec`` is the world's :class:`drivers.sim.world.WorldSpec`, ``pose`` the robot's (x, y,
+    heading) and ``camera_x_m`` the camera's offset ahead of it."""
+    x, y, heading = pose
+    c, s = math.cos(heading), math.sin(heading)
+    x, y = x + camera_x_m * c, y + camera_x_m * s
+    x0, y0, x1, y1 = spec.room(room_name).footprint
+    # where the axis crosses the footprint's edge: the nearest of the x and y edges it heads for
+    ahead = min(
+        (x1 - x) / c if c > 1e-9 else (x0 - x) / c if c < -1e-9 else math.inf,
+        (y1 - y) / s if s > 1e-9 else (y0 - y) / s if s < -1e-9 else math.inf,
+    )
+    ahead = max(ahead, 0.0)  # a camera already past the footprint's edge (in a doorway)
+    if ahead >= near_m:
+        return "open"
+    hx, hy = x + ahead * c, y + ahead * s
+    for door in spec.doors:
+        if room_name in door.between and math.hypot(hx - door.at[0], hy - door.at[1]) <= door.width_m / 2:
+            return "door"
+    return "wall"
+
+
+def rendered_views(root: Path, split: str) -> list[str | None]:
+    """:func:`view_of` of every frame of a rendered split, in :func:`rendered_frames` order;
+    None for a frame whose world (a bundled or generated one) or room cannot be found."""
+    from drivers.sim.world import WorldError, load_world
+    from robot.learn.folders import rendered_frames
+
+    specs: dict[str, Any] = {}
+    views: list[str | None] = []
+    for _folder, record in rendered_frames(root, split):
+        world, room, pose = record.get("world"), record.get("room"), record.get("pose")
+        if world not in specs:
+            name = f"generated:{world.removeprefix('generated_')}" if str(world).startswith("generated_") else world
+            try:
+                specs[world] = load_world(name) if isinstance(name, str) else None
+            except WorldError:
+                specs[world] = None
+        spec = specs[world]
+        room_name = room.split("/", 1)[-1] if isinstance(room, str) else None
+        if spec is None or room_name not in {r.name for r in spec.rooms} or not isinstance(pose, list) or len(pose) != 3:
+            views.append(None)
+            continue
+        camera = record.get("camera") if isinstance(record.get("camera"), dict) else {}
+        views.append(view_of(spec, room_name, tuple(pose), float(camera.get("x_m", 0.0))))
+    return views
+
+
+def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...], views: list[str | None] | None = None) -> dict[str, Any]:
     """:func:`score` of ``model`` on a :class:`robot.learn.place.PlaceImages`."""
     from robot.perception.place import PlaceClassifier
 
@@ -59,7 +118,7 @@ def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...]) -> dict[
         np.argmax(classifier.probabilities(list(part.images[i : i + 256])), axis=1) for i in range(0, len(part), 256)
     ]
     predicted = np.concatenate(predicted) if predicted else np.zeros(0, np.int64)
-    return score(predicted, part.labels, tuple(classes), part.lighting)
+    return score(predicted, part.labels, tuple(classes), part.lighting, views)
 
 
 def drive_frames(world: str, *, duration_s: float, seed: int, hz: float,
@@ -150,15 +209,16 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     size = tuple(card.preprocess["size"])
     if is_rendered_dataset(data):
         part = rendered_split(data, "test", card.classes, size, key=str(card.dataset.get("classes_from", "place")))
-        split = "test"
+        split, views = "test", rendered_views(data, "test")
     else:
         folder = open_class_folder(data)
         indices, split, remap = scored_selection(folder, card, data, path)
         part = folder_part(folder, indices, size)
         part.labels = remap[part.labels]
+        views = None
     if not len(part):
         raise UsageError(f"--data {data}: no images to score")
-    return {"model": str(path), "data": str(data), "split": split, **score_images(model, part, card.classes)}
+    return {"model": str(path), "data": str(data), "split": split, **score_images(model, part, card.classes, views)}
 
 
 def format_result(result: dict[str, Any]) -> str:
@@ -172,6 +232,8 @@ def format_result(result: dict[str, Any]) -> str:
         lines.append(f"    {name:<{width}} {value:.4f}  ({result['counts'][name]} frames)")
     for name, row in result.get("per_lighting", {}).items():
         lines.append(f"  lighting {name:<8} {row['accuracy']:.4f}  ({row['frames']} frames)")
+    for name, row in result.get("per_view", {}).items():
+        lines.append(f"  view     {name:<8} {row['accuracy']:.4f}  ({row['frames']} frames)")
     if "per_frame" in result:
         lines[1] += f"  filtered (dwell {result['dwell_s']} s, {result['place_hz']} Hz)"
         lines.append(f"  each frame alone: accuracy {result['per_frame']['accuracy']:.4f}; "
