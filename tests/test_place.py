@@ -312,7 +312,7 @@ def test_reads_what_robot_dataset_writes(tmp_path: Path) -> None:
 
 def test_view_tells_a_door_a_wall_and_open_room_ahead() -> None:
     from drivers.sim.world import load_world
-    from robot.eval.place import view_of
+    from robot.eval.place import nearest_floor_m, view_of
 
     atrium = load_world("atrium")  # Atrium is x 0-6, y 0-6; doors at (6.0, 3.6) east and (1.5, 6.0) north
     assert view_of(atrium, "Atrium", (5.6, 3.6, 0.0), 0.07) == "door"  # 0.33 m to the east door
@@ -323,6 +323,13 @@ def test_view_tells_a_door_a_wall_and_open_room_ahead() -> None:
     # the camera (7 cm ahead) already in the doorway: nothing of the room ahead
     assert view_of(atrium, "Atrium", (5.97, 3.6, 0.0), 0.07) == "door"
     assert view_of(atrium, "Atrium", (5.6, 3.6, 0.0), 0.07, near_m=0.2) == "open"
+    # the door nearer than the nearest floor the camera sees: a doorway, none of the room in view
+    assert view_of(atrium, "Atrium", (5.85, 3.6, 0.0), 0.07, floor_from_m=0.12) == "doorway"
+    assert view_of(atrium, "Atrium", (5.75, 3.6, 0.0), 0.07, floor_from_m=0.12) == "door"
+    # the dataset's camera, 12 cm up, pitched 20 degrees, 48.8 degrees vertical field: 12.3 cm
+    camera = {"height": 240, "fy": 264.538532, "height_m": 0.12, "pitch_deg": 20.0}
+    assert nearest_floor_m(camera) == pytest.approx(0.12 / math.tan(math.radians(20 + 24.4)), abs=1e-3)
+    assert nearest_floor_m({}) == 0.0
 
 
 def test_eval_scores_per_view_on_rendered_frames(tmp_path: Path) -> None:
@@ -331,7 +338,7 @@ def test_eval_scores_per_view_on_rendered_frames(tmp_path: Path) -> None:
 
     data = write_tiny_dataset(tmp_path / "rendered", frames_per_world=3)
     views = place.rendered_views(data, "test")
-    assert len(views) == 3 and set(views) <= {"door", "wall", "open"}
+    assert len(views) == 3 and set(views) <= {"doorway", "door", "wall", "open"}
     truth = np.zeros(3, np.int64)
     result = place.score(np.asarray([0, 1, 0]), truth, ("a", "b"), [None] * 3, views)
     assert sum(r["frames"] for r in result["per_view"].values()) == 3

@@ -55,10 +55,13 @@ def score(predicted: np.ndarray, truth: np.ndarray, classes: tuple[str, ...], li
 NEAR_M = 0.5
 
 
-def view_of(spec: Any, room_name: str, pose: tuple[float, float, float], camera_x_m: float, near_m: float = NEAR_M) -> str:
+def view_of(spec: Any, room_name: str, pose: tuple[float, float, float], camera_x_m: float, *,
+            floor_from_m: float = 0.0, near_m: float = NEAR_M) -> str:
     """What the camera faces along its axis: ``door`` when the axis leaves the robot's room
     through a door less than ``near_m`` ahead (the frame shows mostly the next room while the
-    robot is in this one), ``wall`` when it meets the room's wall that close, else ``open``.
+    robot is in this one), ``doorway`` when that door is nearer than ``floor_from_m`` (the
+    nearest floor the camera sees: none of this room's floor is in the frame), ``wall`` when
+    the axis meets the room's wall less than ``near_m`` ahead, else ``open``.
 
     ``spec`` is the world's :class:`drivers.sim.world.WorldSpec`, ``pose`` the robot's (x, y,
     heading) and ``camera_x_m`` the camera's offset ahead of it."""
@@ -77,8 +80,19 @@ def view_of(spec: Any, room_name: str, pose: tuple[float, float, float], camera_
     hx, hy = x + ahead * c, y + ahead * s
     for door in spec.doors:
         if room_name in door.between and math.hypot(hx - door.at[0], hy - door.at[1]) <= door.width_m / 2:
-            return "door"
+            return "doorway" if ahead < floor_from_m else "door"
     return "wall"
+
+
+def nearest_floor_m(camera: dict[str, Any]) -> float:
+    """How far ahead of the camera the bottom image row meets the floor, from a frame record's
+    ``camera`` (``height_m``, ``pitch_deg`` down, ``fy`` and ``height`` in pixels); 0 when unknown."""
+    try:
+        half_vfov = math.atan(float(camera["height"]) / 2 / float(camera["fy"]))
+        down = math.radians(float(camera["pitch_deg"])) + half_vfov
+        return float(camera["height_m"]) / math.tan(down) if 0 < down < math.pi / 2 else 0.0
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return 0.0
 
 
 def rendered_views(root: Path, split: str) -> list[str | None]:
@@ -103,7 +117,7 @@ def rendered_views(root: Path, split: str) -> list[str | None]:
             views.append(None)
             continue
         camera = record.get("camera") if isinstance(record.get("camera"), dict) else {}
-        views.append(view_of(spec, room_name, tuple(pose), float(camera.get("x_m", 0.0))))
+        views.append(view_of(spec, room_name, tuple(pose), float(camera.get("x_m", 0.0)), floor_from_m=nearest_floor_m(camera)))
     return views
 
 
