@@ -1,8 +1,10 @@
 """Obstacle boxes from the learned one-stage detector (``models/detector.onnx``, docs/models.md).
 
 The network (trained by ``robot train detector``, in the spirit of paper 002's GhostNet-YOLOv5s,
-sized for the Pi) sees the frame resized to the card's ``preprocess.size`` (192 x 144 RGB,
-scaled to [0, 1], NCHW) and predicts on one stride-8 grid, anchor-free (FCOS-style): per cell
+sized for the Pi) sees the frame resized to the card's ``preprocess.size`` (RGB scaled to
+[0, 1], NCHW; 256 x 192 for the shipped model) and predicts on the grids of the card's
+``preprocess.strides`` (stride 8, and stride 4 for small boxes in the shipped model; 192 x 144
+and stride 8 alone by default), anchor-free (FCOS-style): per cell
 a box (the distances to its four sides, decoded inside the graph to ``x0, y0, x1, y1`` in
 input pixels) and per class a score, the geometric mean of the class probability and the
 cell's centre-ness. Here each cell keeps its best class; cells scoring below the threshold
