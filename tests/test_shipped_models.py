@@ -1,0 +1,65 @@
+"""The committed models (``models/*.onnx``) do their job on frames of the held-out test worlds.
+
+A few frames of office_c and atrium (the worlds every model's test split is drawn from, never
+trained on) are rendered by the real renderer, with paper 000's augmentations on a part of
+them, and each shipped model is scored by its ``robot eval`` code through onnxruntime, as a
+user would. The frames are few (48), so the bars sit below the figures measured on the 4800
+test frames (docs/models.md); they catch a broken export, a card that no longer matches its
+file, or preprocessing that drifted from the training's.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from robot.inference import MODELS_DIR, read_card
+
+SHIPPED = ("classifier", "segment", "detector")
+
+
+@pytest.fixture(scope="module")
+def test_worlds(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from tests.dataset_fixture import write_tiny_dataset
+
+    # office only fills the training split the dataset format needs; nothing trains on it here
+    return write_tiny_dataset(tmp_path_factory.mktemp("shipped") / "data", frames_per_world=24,
+                              worlds=("office", "office_c", "atrium"), test=("office_c", "atrium"), val=())
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_each_shipped_model_has_its_card_and_the_command_that_made_it(name: str) -> None:
+    card = read_card(MODELS_DIR / f"{name}.onnx")
+    assert card.name == name and card.classes
+    assert card.training["command"][:2] == ["train", name]
+    assert card.training["onnx_parity_max_abs"] <= 1e-4
+
+
+def test_shipped_detector_finds_the_obstacles_of_unseen_worlds(test_worlds: Path) -> None:
+    from robot.eval.detector import evaluate
+
+    card = read_card(MODELS_DIR / "detector.onnx")
+    # the shipped recipe: 256x192 with the stride-4 branch (768 + 3072 cells)
+    assert card.preprocess["size"] == [256, 192] and card.preprocess["strides"] == [8, 4]
+    assert card.outputs[0].shape == ("batch", 3840, 4)
+    result = evaluate(argparse.Namespace(data=test_worlds, model=None))
+    assert result["frames"] == 48 and result["objects"] >= 40
+    assert result["map50"] >= 0.8  # 0.912 on the 4800 test frames
+    assert result["recall"] >= 0.85
+
+
+def test_shipped_unet_beats_the_colour_threshold_on_unseen_worlds(test_worlds: Path) -> None:
+    from robot.eval.segment import evaluate
+
+    result = evaluate(argparse.Namespace(data=test_worlds, model=None))
+    assert result["iou"] >= 0.93  # 0.954 on sim-v4's test frames
+    assert result["iou"] > result["baseline_iou"]
+
+
+def test_shipped_classifier_names_the_obstacles_of_unseen_worlds(test_worlds: Path) -> None:
+    from robot.eval.classifier import evaluate
+
+    result = evaluate(argparse.Namespace(data=test_worlds, model=None, json=True))
+    assert result["precision"] >= 0.95 and result["recall"] >= 0.95  # 0.980 / 0.985 on sim-v4's test crops
