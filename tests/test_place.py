@@ -327,7 +327,8 @@ def test_view_tells_a_door_a_wall_and_open_room_ahead() -> None:
     assert view_of(atrium, "Atrium", (5.85, 3.6, 0.0), 0.07, floor_from_m=0.12) == "doorway"
     assert view_of(atrium, "Atrium", (5.75, 3.6, 0.0), 0.07, floor_from_m=0.12) == "door"
     # the dataset's camera, 12 cm up, pitched 20 degrees, 48.8 degrees vertical field: 12.3 cm
-    camera = {"height": 240, "fy": 264.538532, "height_m": 0.12, "pitch_deg": 20.0}
+    camera = {"width": 320, "height": 240, "fx": 264.538532, "fy": 264.538532, "cx": 160.0, "cy": 120.0,
+              "height_m": 0.12, "pitch_deg": 20.0}
     assert nearest_floor_m(camera) == pytest.approx(0.12 / math.tan(math.radians(20 + 24.4)), abs=1e-3)
     assert nearest_floor_m({}) == 0.0
 

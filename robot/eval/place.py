@@ -85,14 +85,19 @@ def view_of(spec: Any, room_name: str, pose: tuple[float, float, float], camera_
 
 
 def nearest_floor_m(camera: dict[str, Any]) -> float:
-    """How far ahead of the camera the bottom image row meets the floor, from a frame record's
-    ``camera`` (``height_m``, ``pitch_deg`` down, ``fy`` and ``height`` in pixels); 0 when unknown."""
+    """How far ahead of the camera the bottom image row's centre meets the floor
+    (:class:`robot.geometry.GroundPlane`), from a frame record's ``camera`` (intrinsics in
+    pixels, ``height_m``, ``pitch_deg`` down); 0 when unknown or when that row sees no floor."""
+    from robot.geometry import GroundPlane, PinholeCamera
+
     try:
-        half_vfov = math.atan(float(camera["height"]) / 2 / float(camera["fy"]))
-        down = math.radians(float(camera["pitch_deg"])) + half_vfov
-        return float(camera["height_m"]) / math.tan(down) if 0 < down < math.pi / 2 else 0.0
-    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        lens = PinholeCamera(int(camera["width"]), int(camera["height"]), float(camera["fx"]), float(camera["fy"]),
+                             float(camera["cx"]), float(camera["cy"]))
+        plane = GroundPlane(lens, float(camera["height_m"]), float(camera["pitch_deg"]))
+    except (KeyError, TypeError, ValueError):
         return 0.0
+    x, _y, below = plane.pixel_to_floor(np.asarray([lens.cx - 0.5]), np.asarray([lens.height_px - 1.0]))
+    return float(x[0]) if below[0] else 0.0
 
 
 def rendered_views(root: Path, split: str) -> list[str | None]:
