@@ -95,6 +95,14 @@ def test_bad_generated_names_name_the_value_and_what_is_allowed() -> None:
         generated_world("office")
 
 
+def test_a_generated_worlds_spec_name_leads_back_to_the_name_that_loads_it() -> None:
+    from drivers.sim.generate import world_argument
+
+    spec = load_world("generated:3")
+    assert spec.name == "generated_3" and world_argument(spec.name) == "generated:3"
+    assert world_argument("office") is None and world_argument("generated:3") is None
+
+
 def test_fillet_rounds_a_corner_with_an_arc_tangent_to_both_legs() -> None:
     pts = fillet([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])
     assert pts[0] == [0.0, 0.0] and pts[-1] == [2.0, 2.0]

@@ -53,6 +53,8 @@ from drivers.sim.world import (
 PREFIX = "generated:"
 _NAME = re.compile(r"^generated:(\d{1,9})$")
 _RANGE = re.compile(r"^generated:(\d{1,9})-(\d{1,9})$")
+#: the ``name`` the spec of world N carries (and the frame records of a dataset rendered from it)
+_SPEC_NAME = re.compile(r"^generated_(\d{1,9})$")
 
 GRID_M = 0.05          # coordinates are multiples of this
 TAPE_MARGIN_M = 0.6    # the tape's legs keep this far from the walls
@@ -73,6 +75,18 @@ KIND_OBSTACLES: dict[str, dict[str, float]] = {
 
 def is_generated_name(text: str) -> bool:
     return bool(_NAME.match(text))
+
+
+def spec_name(seed: int) -> str:
+    """The ``name`` of generated world ``seed``'s spec: ``generated_17`` (``generated:17`` loads it)."""
+    return f"generated_{seed}"
+
+
+def world_argument(name: str) -> str | None:
+    """A generated world's spec name back to the name that loads it (``generated_17`` ->
+    ``generated:17``); None for any other name."""
+    m = _SPEC_NAME.match(name)
+    return f"{PREFIX}{m.group(1)}" if m else None
 
 
 def expand_generated(text: str) -> list[str] | None:
@@ -572,7 +586,7 @@ def _candidate(seed: int, rng: np.random.Generator) -> dict[str, Any]:
     first = corners[1]
     yaw = math.degrees(math.atan2(first[1] - corners[0][1], first[0] - corners[0][0]))
     data: dict[str, Any] = {
-        "name": f"generated_{seed}",
+        "name": spec_name(seed),
         "description": "",
         "rooms": room_tables,
         "doors": door_tables,

@@ -103,6 +103,7 @@ def nearest_floor_m(camera: dict[str, Any]) -> float:
 def rendered_views(root: Path, split: str) -> list[str | None]:
     """:func:`view_of` of every frame of a rendered split, in :func:`rendered_frames` order;
     None for a frame whose world (a bundled or generated one) or room cannot be found."""
+    from drivers.sim.generate import world_argument
     from drivers.sim.world import WorldError, load_world
     from robot.learn.folders import rendered_frames
 
@@ -111,9 +112,8 @@ def rendered_views(root: Path, split: str) -> list[str | None]:
     for _folder, record in rendered_frames(root, split):
         world, room, pose = record.get("world"), record.get("room"), record.get("pose")
         if world not in specs:
-            name = f"generated:{world.removeprefix('generated_')}" if str(world).startswith("generated_") else world
             try:
-                specs[world] = load_world(name) if isinstance(name, str) else None
+                specs[world] = load_world(world_argument(world) or world) if isinstance(world, str) else None
             except WorldError:
                 specs[world] = None
         spec = specs[world]
