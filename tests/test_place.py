@@ -215,8 +215,10 @@ def test_class_folders_train_on_part_and_eval_scores_the_held_out_part(tmp_path:
 
     data = write_class_folders(tmp_path / "rooms")
     out = tmp_path / "real" / "place.onnx"
-    metrics = place.train(train_args("place", data, out, "--epochs", "2", "--holdout", "0.2", "--size", "32x32"))
+    metrics = place.train(train_args("place", data, out, "--epochs", "2", "--holdout", "0.2", "--size", "32x32",
+                                     "--geometric"))
     card = read_card(out)
+    assert "rotation" in card.training["augment"] and "flip" in card.training["augment"]
     assert card.dataset["layout"] == "class-folders" and card.dataset["images"] == {"corridor": 10, "office": 10}
     assert card.dataset["frames"] == {"train": 16, "held-out": 4}
     assert card.inputs[0].shape == ("batch", 3, 32, 32)
@@ -227,6 +229,31 @@ def test_class_folders_train_on_part_and_eval_scores_the_held_out_part(tmp_path:
     other = write_class_folders(tmp_path / "more", per_class=3, seed=5)
     every = place_eval.evaluate(eval_args(other, out))
     assert every["split"] == "all" and every["frames"] == 6
+
+
+def test_random_affine_is_seeded_and_moves_the_image_by_its_shift_and_zoom() -> None:
+    import torch
+
+    from robot.learn.common import random_affine
+
+    x = torch.rand(6, 3, 36, 48)
+    assert torch.allclose(random_affine(torch, x, torch.Generator().manual_seed(0), degrees=0, shift=0, zoom=0), x,
+                          atol=1e-5)
+    a, b = (random_affine(torch, x, torch.Generator().manual_seed(4)) for _ in range(2))
+    assert torch.equal(a, b) and not torch.allclose(a, x, atol=0.05)
+    # a bright column at x = 24 of 48 (0.5 px right of the centre): a shift of up to 8 % of the
+    # width is up to 3.84 px of the source, magnified by the zoom (up to 1.15) to 4.42 px, and
+    # the zoom moves the column 0.075 px more
+    bar = torch.zeros(64, 1, 36, 48)
+    bar[..., 24] = 1.0
+    moved = random_affine(torch, bar, torch.Generator().manual_seed(1), degrees=0).mean(dim=(1, 2))
+    columns = (moved * torch.arange(48.0)).sum(dim=1) / moved.sum(dim=1)
+    assert (columns - 24.0).abs().max() <= 4.42 + 0.075 + 0.05 and (columns - 24.0).abs().max() > 2.0
+    # a rotation is one in pixels: a square stays a square (same area) on a 4:3 image
+    square = torch.zeros(1, 1, 36, 48)
+    square[..., 14:22, 20:28] = 1.0
+    turned = random_affine(torch, square, torch.Generator().manual_seed(1), degrees=90, shift=0, zoom=0)
+    assert abs(float(turned.sum()) - 64.0) < 8.0
 
 
 def test_stratified_split_is_seeded_disjoint_and_per_class() -> None:

@@ -81,6 +81,32 @@ def flip_and_gain(torch: Any, x: Any, generator: Any) -> Any:
     return (x * gain).clamp(0.0, 1.0)
 
 
+#: what :func:`random_affine` does with its defaults, for the model cards
+RANDOM_AFFINE = "affine p=1: rotation U(-5, 5) deg, shift U(-8, 8) % of width and height, zoom U(1, 1.15), edge pixels repeated"
+
+
+def random_affine(torch: Any, x: Any, generator: Any, *, degrees: float = 5.0, shift: float = 0.08,
+                  zoom: float = 0.15) -> Any:
+    """A random rotation, shift and zoom-in of each image of a batch (N, C, H, W), as a camera
+    that stood a little closer, turned or rolled would see it: rotation U(-``degrees``,
+    ``degrees``), shift U(-``shift``, ``shift``) of the width and height, zoom U(1, 1 + ``zoom``);
+    bilinear, the edge pixels repeated where the view leaves the frame. Zero everywhere is the
+    identity (up to float rounding)."""
+    n = x.shape[0]
+    u = torch.rand(n, 4, generator=generator, dtype=x.dtype)
+    angle = torch.deg2rad(torch.tensor(degrees, dtype=x.dtype)) * (2.0 * u[:, 0] - 1.0)
+    scale = 1.0 / (1.0 + zoom * u[:, 1])  # the sampled area shrinks: the image is zoomed in
+    tx, ty = shift * 2.0 * (2.0 * u[:, 2] - 1.0), shift * 2.0 * (2.0 * u[:, 3] - 1.0)  # grid units: [-1, 1] is the width
+    cos, sin = torch.cos(angle) * scale, torch.sin(angle) * scale
+    aspect = x.shape[3] / x.shape[2]  # a rotation in pixels, not in the square grid's units
+    theta = torch.stack([
+        torch.stack([cos, -sin / aspect, tx], dim=1),
+        torch.stack([sin * aspect, cos, ty], dim=1),
+    ], dim=1)  # fmt: skip
+    grid = torch.nn.functional.affine_grid(theta, list(x.shape), align_corners=False)
+    return torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
 def channel_mean_std(images: np.ndarray, chunk: int = 8192, floor: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
     """Per-channel mean and (sample) standard deviation of (N, H, W, C) uint8 images scaled to
     [0, 1], accumulated in float64 a chunk at a time (no float copy of the whole set). The

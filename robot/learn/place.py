@@ -72,6 +72,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=1, help="rendered data: use every Nth training frame (default 1)")
     p.add_argument("--normalise", choices=("dataset", "image"), default="dataset",
                    help="per-channel normalisation by the training set's statistics (default) or by each image's own")
+    p.add_argument("--geometric", action="store_true",
+                   help="also augment with a random rotation (5 deg), shift (8 %%) and zoom (up to 1.15) per image")
     p.add_argument("--holdout", type=float, default=0.2, help="class folders: held-out fraction per class (default 0.2)")
     p.add_argument("--classes", choices=LABEL_KEYS, default="place",
                    help="rendered data: what a class is, the room kind (`place`, default) or the room itself "
@@ -225,10 +227,12 @@ def build_model(classes: int) -> Any:
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
         FLIP_AND_GAIN,
+        RANDOM_AFFINE,
         channel_mean_std,
         finish_image_classifier,
         fit_image_classifier,
         flip_and_gain,
+        random_affine,
         require_torch,
         seed_everything,
     )
@@ -265,6 +269,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     def prepare(x: Any, generator: Any) -> Any:
         x = flip_and_gain(torch, x.float() / 255.0, generator)
+        if args.geometric:
+            x = random_affine(torch, x, generator)
         if args.normalise == "image":
             x = (x - x.mean(dim=(2, 3), keepdim=True)) / x.std(dim=(2, 3), keepdim=True, correction=0).clamp_min(1e-3)
         return (x - m) / s
@@ -282,7 +288,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     return finish_image_classifier(
         torch, model, torch.from_numpy(place_input(list(report.images[:4]), preprocess)), args.out,
         name="place", input_name="image", preprocess=preprocess, classes=data.classes, dataset=data.dataset,
-        fitted=fitted, augment=FLIP_AND_GAIN,
+        fitted=fitted, augment=f"{FLIP_AND_GAIN}; {RANDOM_AFFINE}" if args.geometric else FLIP_AND_GAIN,
         seed=args.seed, threads=args.threads, report_split=data.report,
         score=lambda onnx: score_images(onnx, report, data.classes),
     )
