@@ -26,7 +26,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]
     root = tmp_path_factory.mktemp("classifier")
     data = write_fixture_dataset(root / "data", {"train": 40, "val": 10, "test": 20}, seed=2)
     out = root / "classifier.onnx"
-    metrics = classifier.train(train_args("classifier", data, out, "--epochs", "25", "--batch-size", "32", "--background", "2"))
+    metrics = classifier.train(train_args("classifier", data, out, "--epochs", "25", "--batch-size", "32", "--background", "2", "--size", "32"))
     return data, out, metrics
 
 

@@ -136,7 +136,9 @@ def train_args(data: Path, out: Path, **extra: object) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     detector.add_arguments(parser)
     args = parser.parse_args([])
-    for k, v in {"data": data, "out": out, "seed": 0, "threads": 1, "json": False, "epochs": 12, "batch": 8, **extra}.items():
+    # the tests' own small recipe, not the shipped one (the parser's defaults)
+    small = {"epochs": 12, "batch": 8, "size": "192x144", "strides": "8", "progressive": "none"}
+    for k, v in {"data": data, "out": out, "seed": 0, "threads": 1, "json": False, **small, **extra}.items():
         setattr(args, k, v)
     return args
 
@@ -275,7 +277,11 @@ def test_size_sets_the_input_and_the_grid(tmp_path: Path) -> None:
 def test_progressive_resizing_plans_the_early_epochs_smaller_and_refuses_bad_plans() -> None:
     from robot.learn.detector import parse_progressive
 
-    assert parse_progressive(None, (320, 240), 3) == [(320, 240)] * 3
+    assert parse_progressive("none", (320, 240), 3) == [(320, 240)] * 3
+    # not given: the shipped recipe's first epoch at 192x144, where that is smaller and leaves epochs
+    assert parse_progressive(None, (320, 240), 3) == [(192, 144)] + [(320, 240)] * 2
+    assert parse_progressive(None, (192, 144), 3) == [(192, 144)] * 3
+    assert parse_progressive(None, (320, 240), 1) == [(320, 240)]
     assert parse_progressive("192x144:2,256x192:1", (320, 240), 5) == [(192, 144)] * 2 + [(256, 192)] + [(320, 240)] * 2
     for bad, message in (("192x144", "expected WxH:EPOCHS"), ("192x144:0", "expected WxH:EPOCHS"),
                          ("400x304:1", "larger than --size 320x240"), ("192x144:5", "leave none of the 5"),

@@ -37,6 +37,26 @@ def test_each_shipped_model_has_its_card_and_the_command_that_made_it(name: str)
     assert card.training["onnx_parity_max_abs"] <= 1e-4
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> None:
+    """`robot train MODEL --data D` on one's own data trains what was shipped: every option
+    but where the data is and how many threads is the parser's default."""
+    from robot.cli import build_parser
+
+    command = read_card(MODELS_DIR / f"{name}.onnx").training["command"]
+    parser = build_parser()
+    shipped = vars(parser.parse_args(command))
+    defaults = vars(parser.parse_args(["train", name, "--data", str(shipped["data"])]))
+    machine = {"threads"}  # how the training ran, not what it trained
+    differ = {k: (shipped[k], defaults[k]) for k in shipped if k not in machine and shipped[k] != defaults[k]}
+    if name == "detector":  # --progressive not given means the recipe's first epoch at 192x144
+        from robot.learn.detector import default_progressive
+
+        assert shipped["progressive"] == default_progressive((256, 192), shipped["epochs"])
+        differ.pop("progressive", None)
+    assert differ == {}
+
+
 def test_shipped_detector_finds_the_obstacles_of_unseen_worlds(test_worlds: Path) -> None:
     from robot.eval.detector import evaluate
 

@@ -51,15 +51,20 @@ from robot.perception.classify import BACKGROUND, classifier_input, crop_box
 
 #: input side of LeNet-5 (``--size`` chooses another; the layers stay LeNet-5's)
 SIZE = 32
+#: ``robot train classifier``'s defaults: the shipped model's recipe (models/classifier.json,
+#: ``training.command``)
+DEFAULT_SIZE = 48
+DEFAULT_EPOCHS = 20
 #: background crops whose label image holds more than this fraction of obstacle pixels are redrawn
 BACKGROUND_MAX_OBSTACLE = 0.02
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--epochs", type=int, default=60, help="passes over the training crops (default 60)")
+    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help=f"passes over the training crops (default {DEFAULT_EPOCHS})")
     p.add_argument("--batch-size", type=int, default=128, help="default 128")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 0.001)")
-    p.add_argument("--size", type=int, default=SIZE, help=f"crop side in pixels, LeNet-5's input (default {SIZE}; at least 16)")
+    p.add_argument("--size", type=int, default=DEFAULT_SIZE,
+                   help=f"crop side in pixels, LeNet-5's input (default {DEFAULT_SIZE}; at least 16)")
     p.add_argument("--margin", type=float, default=0.15, help="crop margin, fraction of the box's longer side (default 0.15)")
     p.add_argument("--min-box", type=int, default=8, help="rendered data: shortest box side in pixels to use it (default 8)")
     p.add_argument("--min-pixels", type=int, default=60, help="rendered data: least visible pixels of an object (default 60)")

@@ -41,9 +41,17 @@ from robot.perception.detector import IOU_THRESHOLD, SCORE_THRESHOLD, preprocess
 if TYPE_CHECKING:
     from robot.learn.dataset import Dataset
 
-#: the network's input (width, height) unless ``--size`` says otherwise
+#: the network's input (width, height) where a function is not given one
 INPUT_SIZE = (192, 144)
 STRIDE = 8
+#: ``robot train detector``'s defaults: the shipped model's recipe (models/detector.json,
+#: ``training.command``), so a retraining on one's own data starts from what was measured
+DEFAULT_EPOCHS = 5
+DEFAULT_SIZE = "256x192"
+DEFAULT_STRIDES = "8,4"
+#: ``--progressive`` when not given: the first epoch at 192x144, if that is smaller than
+#: ``--size`` and leaves epochs at ``--size``; ``--progressive none`` trains every epoch at ``--size``
+DEFAULT_PROGRESSIVE = "192x144:1"
 #: ``--strides``: the head's scales, the stride-8 one always; 4 adds the small-box branch
 STRIDE_CHOICES: tuple[tuple[int, ...], ...] = ((8,), (8, 4))
 #: with the stride-4 branch, a box whose longer side is under this (input pixels) is taught
@@ -65,9 +73,22 @@ def parse_size(text: str) -> tuple[int, int]:
     return parse_input_size(text, multiple=16, lo=64, hi=640, example="192x144")
 
 
+def default_progressive(size: tuple[int, int], epochs: int) -> str:
+    """What ``--progressive`` means when it is not given (:data:`DEFAULT_PROGRESSIVE`, or none)."""
+    spec, _, count = DEFAULT_PROGRESSIVE.rpartition(":")
+    w, h = parse_size(spec)
+    smaller = w <= size[0] and h <= size[1] and (w, h) != size
+    return DEFAULT_PROGRESSIVE if smaller and epochs > int(count) else "none"
+
+
 def parse_progressive(text: str | None, size: tuple[int, int], epochs: int) -> list[tuple[int, int]]:
     """``--progressive WxH:N[,WxH:N...]``: the input size of each epoch, the listed sizes for
-    their epochs first, ``size`` for the rest (at least one epoch)."""
+    their epochs first, ``size`` for the rest (at least one epoch). ``none`` (or nothing) is
+    every epoch at ``size``; None is :func:`default_progressive`."""
+    if text is None:
+        text = default_progressive(size, epochs)
+    if text.strip().lower() == "none":
+        return [size] * epochs
     plan: list[tuple[int, int]] = []
     for part in (text or "").split(","):
         if not part.strip():
@@ -303,17 +324,18 @@ def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--epochs", type=int, default=60, help="training epochs (default 60)")
+    parser.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help=f"training epochs (default {DEFAULT_EPOCHS})")
     parser.add_argument("--batch", type=int, default=32, help="batch size (default 32)")
     parser.add_argument("--lr", type=float, default=0.003, help="AdamW peak learning rate (default 0.003)")
     parser.add_argument("--limit", type=int, default=None, help="use at most this many frames per split (quick runs)")
-    parser.add_argument("--size", default=f"{INPUT_SIZE[0]}x{INPUT_SIZE[1]}",
-                        help=f"network input WxH, multiples of 16 (default {INPUT_SIZE[0]}x{INPUT_SIZE[1]})")
-    parser.add_argument("--strides", default="8", help="the head's scales: 8 (default) or 8,4 (a stride-4 branch "
-                        f"for boxes under {SMALL_BOX_PX:g} px on their longer side)")
+    parser.add_argument("--size", default=DEFAULT_SIZE,
+                        help=f"network input WxH, multiples of 16 (default {DEFAULT_SIZE})")
+    parser.add_argument("--strides", default=DEFAULT_STRIDES, help=f"the head's scales: 8 or 8,4 (default {DEFAULT_STRIDES}: "
+                        f"a stride-4 branch for boxes under {SMALL_BOX_PX:g} px on their longer side)")
     parser.add_argument("--progressive", default=None, metavar="WxH:N[,WxH:N]",
                         help="progressive resizing: the first N epochs at the smaller input WxH, then --size "
-                             "(e.g. 192x144:4,256x192:2)")
+                             f"(e.g. 192x144:4,256x192:2; default {DEFAULT_PROGRESSIVE} when 192x144 is smaller "
+                             "than --size, `none`: every epoch at --size)")
 
 
 def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], classes: list[np.ndarray],

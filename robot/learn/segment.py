@@ -12,7 +12,7 @@ Data (``--data DIR``), either
   the loss and the scores). A seeded ``--test-fraction`` of the pairs is held out and scored;
   the card lists them, so ``robot eval segment`` scores the same ones.
 
-The network (docs/models.md, ``## segment``): the input (``--size``, 128x96 by default) is
+The network (docs/models.md, ``## segment``): the input (``--size``, 160x120 by default) is
 folded 2x2 into channels (pixel unshuffle), a three-level U-Net (``--widths``, 16-32-64 by
 default: a 3x3 convolution per level, stride-2 convolutions down, transposed convolutions up,
 skip connections concatenated) works at half the input's resolution, and the head's
@@ -60,9 +60,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-dir", default=None, help="plain folder: the images' subfolder (default: detected)")
     p.add_argument("--label-dir", default=None, help="plain folder: the label PNGs' subfolder (default: detected)")
     p.add_argument("--test-fraction", type=float, default=0.3, help="plain folder: fraction held out (default 0.3)")
-    p.add_argument("--size", default="128x96", help="network input WxH, multiples of 8 (default 128x96)")
+    # the defaults of --size and --epochs are the shipped model's recipe (models/segment.json, training.command)
+    p.add_argument("--size", default="160x120", help="network input WxH, multiples of 8 (default 160x120)")
     p.add_argument("--widths", default="16,32,64", help="channels per U-Net level (default 16,32,64)")
-    p.add_argument("--epochs", type=int, default=60, help="passes over the training images (default 60)")
+    p.add_argument("--epochs", type=int, default=10, help="passes over the training images (default 10)")
     p.add_argument("--batch-size", type=int, default=16, help="images per step (default 16)")
     p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate, one-cycle schedule (default 0.003)")
     p.add_argument("--max-train", type=int, default=0, help="use at most this many training frames, seeded (0: all)")
