@@ -50,9 +50,9 @@ def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> 
     machine = {"threads"}  # how the training ran, not what it trained
     differ = {k: (shipped[k], defaults[k]) for k in shipped if k not in machine and shipped[k] != defaults[k]}
     if name == "detector":  # --progressive not given means the recipe's first epoch at 192x144
-        from robot.learn.detector import default_progressive
+        from robot.learn.detector import default_progressive, parse_size
 
-        assert shipped["progressive"] == default_progressive((256, 192), shipped["epochs"])
+        assert shipped["progressive"] == default_progressive(parse_size(shipped["size"]), shipped["epochs"])
         differ.pop("progressive", None)
     assert differ == {}
 

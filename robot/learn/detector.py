@@ -49,9 +49,10 @@ STRIDE = 8
 DEFAULT_EPOCHS = 5
 DEFAULT_SIZE = "256x192"
 DEFAULT_STRIDES = "8,4"
-#: ``--progressive`` when not given: the first epoch at 192x144, if that is smaller than
-#: ``--size`` and leaves epochs at ``--size``; ``--progressive none`` trains every epoch at ``--size``
-DEFAULT_PROGRESSIVE = "192x144:1"
+#: ``--progressive`` when not given, (input size, epochs): the first epoch at 192x144, if that
+#: is smaller than ``--size`` and leaves epochs at ``--size``; ``--progressive none`` trains
+#: every epoch at ``--size``
+DEFAULT_PROGRESSIVE: tuple[tuple[int, int], int] = ((192, 144), 1)
 #: ``--strides``: the head's scales, the stride-8 one always; 4 adds the small-box branch
 STRIDE_CHOICES: tuple[tuple[int, ...], ...] = ((8,), (8, 4))
 #: with the stride-4 branch, a box whose longer side is under this (input pixels) is taught
@@ -75,10 +76,9 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def default_progressive(size: tuple[int, int], epochs: int) -> str:
     """What ``--progressive`` means when it is not given (:data:`DEFAULT_PROGRESSIVE`, or none)."""
-    spec, _, count = DEFAULT_PROGRESSIVE.rpartition(":")
-    w, h = parse_size(spec)
+    (w, h), count = DEFAULT_PROGRESSIVE
     smaller = w <= size[0] and h <= size[1] and (w, h) != size
-    return DEFAULT_PROGRESSIVE if smaller and epochs > int(count) else "none"
+    return f"{w}x{h}:{count}" if smaller and epochs > count else "none"
 
 
 def parse_progressive(text: str | None, size: tuple[int, int], epochs: int) -> list[tuple[int, int]]:
@@ -90,7 +90,7 @@ def parse_progressive(text: str | None, size: tuple[int, int], epochs: int) -> l
     if text.strip().lower() == "none":
         return [size] * epochs
     plan: list[tuple[int, int]] = []
-    for part in (text or "").split(","):
+    for part in text.split(","):
         if not part.strip():
             continue
         spec, sep, count = part.strip().rpartition(":")
@@ -324,6 +324,7 @@ def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    (early_w, early_h), early_epochs = DEFAULT_PROGRESSIVE
     parser.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help=f"training epochs (default {DEFAULT_EPOCHS})")
     parser.add_argument("--batch", type=int, default=32, help="batch size (default 32)")
     parser.add_argument("--lr", type=float, default=0.003, help="AdamW peak learning rate (default 0.003)")
@@ -334,8 +335,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         f"a stride-4 branch for boxes under {SMALL_BOX_PX:g} px on their longer side)")
     parser.add_argument("--progressive", default=None, metavar="WxH:N[,WxH:N]",
                         help="progressive resizing: the first N epochs at the smaller input WxH, then --size "
-                             f"(e.g. 192x144:4,256x192:2; default {DEFAULT_PROGRESSIVE} when 192x144 is smaller "
-                             "than --size, `none`: every epoch at --size)")
+                             f"(e.g. 192x144:4,256x192:2; default {early_w}x{early_h}:{early_epochs} when that is "
+                             "smaller than --size, `none`: every epoch at --size)")
 
 
 def _batch_targets(torch: Any, centres: np.ndarray, boxes: list[np.ndarray], classes: list[np.ndarray],
