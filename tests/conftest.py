@@ -1,4 +1,4 @@
-"""Settings for the whole test suite.
+"""Settings and shared fixtures for the whole test suite.
 
 Tests marked ``hw`` need the robot itself (a Pi 4 with the camera, the HC-SR04 and the
 motor bridge wired up) and run only with ``ROBOT_HW_TESTS=1``. Anywhere else they are
@@ -8,8 +8,10 @@ deselected at collection, not skipped: a normal run reports only what it ran.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
 import pytest
+from gpiozero.pins.mock import MockFactory, MockPWMPin
 
 #: the environment variable that turns the hardware tests on, and the value that does
 HW_TESTS_ENV = "ROBOT_HW_TESTS"
@@ -28,3 +30,27 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if hardware:
         config.hook.pytest_deselected(items=hardware)
         items[:] = [item for item in items if item.get_closest_marker("hw") is None]
+
+
+
+def _fresh_factory(factory: MockFactory) -> Iterator[MockFactory]:
+    try:
+        yield factory
+    finally:
+        factory.reset()
+        factory.close()
+
+
+@pytest.fixture
+def mock_factory() -> Iterator[MockFactory]:
+    """A fresh gpiozero ``MockFactory`` for one test, handed to each device as its
+    ``pin_factory`` (never set as gpiozero's global default), reset and closed afterwards."""
+    yield from _fresh_factory(MockFactory())
+
+
+@pytest.fixture
+def mock_pwm_factory() -> Iterator[MockFactory]:
+    """The same with PWM-capable pins (``MockPWMPin``), as in gpiozero's own output-device
+    tests, for the motor drivers. gpiozero keeps a pin PWM-capable or not for its life, so the
+    sonar's ``MockTriggerPin`` needs the plain factory."""
+    yield from _fresh_factory(MockFactory(pin_class=MockPWMPin))

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from gpiozero.pins.mock import MockFactory, MockTriggerPin
+from gpiozero.pins.mock import MockTriggerPin
 
 from drivers.errors import DriverConfigError
 from drivers.sim.fakes import SimFaults, SimMotors
@@ -403,15 +403,6 @@ def test_sonar_readings_csv(tmp_path):
 
 TRIGGER, ECHO = "GPIO23", "GPIO24"
 
-
-@pytest.fixture
-def mock_factory():
-    factory = MockFactory()
-    try:
-        yield factory
-    finally:
-        factory.reset()
-        factory.close()
 
 
 def echo_widths_s(echo_pin) -> list[float]:

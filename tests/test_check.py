@@ -56,15 +56,6 @@ def sim_config(tmp_path: Path) -> Path:
     )
 
 
-@pytest.fixture
-def mock_factory():
-    factory = MockFactory()
-    try:
-        yield factory
-    finally:
-        factory.reset()
-        factory.close()
-
 
 def rows_by_name(rows: list[check.Row]) -> dict[str, check.Row]:
     return {row.name: row for row in rows}

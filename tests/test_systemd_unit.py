@@ -207,15 +207,6 @@ def gpio_config(tmp_path: Path) -> Path:
     return path
 
 
-@pytest.fixture
-def mock_factory():
-    factory = MockFactory()
-    try:
-        yield factory
-    finally:
-        factory.reset()
-        factory.close()
-
 
 def test_motor_pins_left_high_by_a_dead_process_are_driven_low(mock_factory: MockFactory) -> None:
     pins = (17, 18, 22, 27)

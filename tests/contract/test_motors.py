@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import pytest
 import serial
-from gpiozero.pins.mock import MockFactory, MockPWMPin
+from gpiozero.pins.mock import MockFactory
 
 from drivers.base import Motors
 from drivers.errors import DriverClosed, MotorLinkLost
@@ -360,16 +360,6 @@ async def check_link_loss_raises_motor_link_lost(rig: MotorsRig) -> None:
 LINK_CONTRACT = (check_link_loss_raises_motor_link_lost,)
 
 
-@pytest.fixture
-def mock_factory():
-    """A fresh ``MockFactory`` with PWM-capable pins, injected rather than set globally."""
-    factory = MockFactory(pin_class=MockPWMPin)
-    try:
-        yield factory
-    finally:
-        factory.reset()
-        factory.close()
-
 
 #: every backend the contract runs on, and how to build its rig
 RIGS: dict[str, Callable[[MockFactory], MotorsRig]] = {
@@ -395,18 +385,18 @@ def run_check(rig: MotorsRig, check) -> None:
 
 @pytest.mark.parametrize("check", CONTRACT, ids=lambda check: check.__name__.removeprefix("check_"))
 @pytest.mark.parametrize("motors_kind", MOTORS_KINDS)
-def test_motors_contract(motors_kind: str, check, mock_factory) -> None:
-    run_check(RIGS[motors_kind](mock_factory), check)
+def test_motors_contract(motors_kind: str, check, mock_pwm_factory) -> None:
+    run_check(RIGS[motors_kind](mock_pwm_factory), check)
 
 
 @pytest.mark.parametrize("check", LINK_CONTRACT, ids=lambda check: check.__name__.removeprefix("check_"))
 @pytest.mark.parametrize("motors_kind", LINK_KINDS)
-def test_motors_link_contract(motors_kind: str, check, mock_factory) -> None:
-    run_check(RIGS[motors_kind](mock_factory), check)
+def test_motors_link_contract(motors_kind: str, check, mock_pwm_factory) -> None:
+    run_check(RIGS[motors_kind](mock_pwm_factory), check)
 
 
-def test_the_link_checks_run_on_every_backend_with_a_link(mock_factory) -> None:
-    rigs = {kind: make(mock_factory) for kind, make in RIGS.items()}
+def test_the_link_checks_run_on_every_backend_with_a_link(mock_pwm_factory) -> None:
+    rigs = {kind: make(mock_pwm_factory) for kind, make in RIGS.items()}
     try:
         assert [kind for kind, rig in rigs.items() if rig.has_link] == LINK_KINDS
         with pytest.raises(NotImplementedError, match="gpio-robot-mock has no link to lose"):

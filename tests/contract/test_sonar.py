@@ -188,16 +188,6 @@ SURROUNDINGS = (check_sees_the_reflector_at_its_distance, check_facing_nothing_i
 # -- the backends ----------------------------------------------------------------------------
 
 
-@pytest.fixture
-def mock_factory():
-    """A fresh gpiozero ``MockFactory`` (gpiozero's ``tests/conftest.py``), injected, not global."""
-    factory = MockFactory()
-    try:
-        yield factory
-    finally:
-        factory.reset()
-        factory.close()
-
 
 def mock_hcsr04(factory: MockFactory, echo_time_s: float = ECHO_TIME_S, **kwargs) -> HCSR04:
     """An HC-SR04 on a ``MockTriggerPin`` that answers every ping with an ``echo_time_s`` pulse.

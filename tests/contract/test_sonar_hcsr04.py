@@ -17,7 +17,6 @@ import warnings
 import pytest
 from gpiozero import Device, GPIODevice, InputDevice
 from gpiozero.exc import GPIOPinInUse
-from gpiozero.pins.mock import MockFactory
 
 from drivers.errors import DriverClosed, DriverConfigError, MissedEcho, SonarError
 from drivers.sonar import (
@@ -30,18 +29,6 @@ from drivers.sonar import (
 from drivers.types import SONAR_MIN_PERIOD_S, Range, RangeState
 from tests.contract.support import run
 from tests.contract.test_sonar import ECHO, ECHO_RANGE_M, ECHO_TIME_S, TRIGGER, mock_hcsr04
-
-
-@pytest.fixture
-def mock_factory():
-    """A fresh gpiozero ``MockFactory`` (gpiozero's ``tests/conftest.py``), injected, not global."""
-    factory = MockFactory()
-    try:
-        yield factory
-    finally:
-        factory.reset()
-        factory.close()
-
 
 # -- the HC-SR04 driver on mock pins ---------------------------------------------------------
 
