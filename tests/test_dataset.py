@@ -304,6 +304,33 @@ def test_same_seed_same_frames_other_seed_other_frames() -> None:
     assert [f.record["pose"] for f in a] != [f.record["pose"] for f in c]
 
 
+def test_episodes_in_one_gl_surface_render_what_each_renders_alone() -> None:
+    """``robot dataset`` keeps one GL context for all its episodes: the frames are the very
+    same pixels as with a context per episode, and closing an episode leaves the surface open."""
+    from drivers.sim.engine import RenderError, open_gl_surface
+
+    body = RobotBody()
+    episodes = [(load_world("corridor"), 4), (load_world("office"), 1)]
+
+    def take(surface=None) -> list:
+        frames = []
+        for spec, seed in episodes:
+            with EpisodeRenderer(spec, body, seed, surface=surface) as ep:
+                frames += [ep.render() for _ in range(2)]
+        return frames
+
+    alone = take()
+    with open_gl_surface(body.camera_width_px, body.camera_height_px) as surface:
+        shared = take(surface)
+        assert not surface.closed
+    assert surface.closed
+    for fa, fb in zip(alone, shared, strict=True):
+        assert fa.record == fb.record
+        assert np.array_equal(fa.rgb, fb.rgb) and np.array_equal(fa.labels, fb.labels)
+    with pytest.raises(RenderError, match="closed"):
+        surface.make_current()
+
+
 def test_nominal_camera_is_what_mujoco_renders() -> None:
     """Square pixels from the model's vertical field of view, principal point centred."""
     from drivers.sim.engine import SimWorld

@@ -50,7 +50,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LABELS", "Collision", "ObstacleState", "RenderError", "SimWorld", "Truth",
-    "Offscreen", "choose_gl_backend", "open_offscreen", "sonar_ray_directions", "wheel_target_speed_m_s",
+    "GLSurface", "Offscreen", "choose_gl_backend", "open_gl_surface", "open_offscreen", "sonar_ray_directions", "wheel_target_speed_m_s",
 ]
 
 #: a sonar return counts only if the angle between the ray and the surface normal is below
@@ -190,23 +190,62 @@ def _gl_context_class(backend: str) -> Any:
     return GLContext
 
 
+class GLSurface:
+    """A GL context of MuJoCo's Python package (``mujoco.egl``/``osmesa``/``glfw``) that
+    :class:`Offscreen` renderers draw in, one model after another.
+
+    With Mesa the first ``MjrContext`` made in a fresh GL context costs about 0.18 s (its
+    shaders are compiled then), a later one in the same context about 0.02 s: a job that
+    renders many short-lived models (``robot dataset``, one model per episode) keeps one
+    surface for all of them. Not thread-safe: GL contexts are current per thread.
+    """
+
+    def __init__(self, width: int, height: int, backend: str) -> None:
+        self.width, self.height, self.backend = width, height, backend
+        self._context: Any = _gl_context_class(backend)(width, height)
+
+    def make_current(self) -> None:
+        if self._context is None:
+            raise RenderError("the GL surface is closed")
+        self._context.make_current()
+
+    @property
+    def closed(self) -> bool:
+        return self._context is None
+
+    def close(self) -> None:
+        """Free the GL context; safe to call twice."""
+        context, self._context = self._context, None
+        if context is not None:
+            context.free()
+
+    def __enter__(self) -> GLSurface:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
 class Offscreen:
     """A small offscreen renderer on MuJoCo's low-level API (``mjr_render``, ``mjr_readPixels``).
 
-    It owns its GL context, made from the backend chosen here rather than the one
+    It draws in its own GL context, made from the backend chosen here rather than the one
     ``mujoco.Renderer`` fixed when mujoco was first imported, so rendering does not depend
-    on who imported mujoco first.
+    on who imported mujoco first; or, given a :class:`GLSurface`, in that one, which it
+    leaves open when it closes.
     """
 
-    def __init__(self, mj: Any, model: Any, width: int, height: int, backend: str) -> None:
-        self._context: Any = None
+    def __init__(self, mj: Any, model: Any, width: int, height: int, backend: str,
+                 surface: GLSurface | None = None) -> None:
+        self._surface: GLSurface | None = None
+        self._owns_surface = surface is None
         self._mjr: Any = None
         self._mj = mj
         self.width, self.height = width, height
         opened = False
         try:
-            self._context = _gl_context_class(backend)(width, height)
-            self._context.make_current()
+            self._surface = GLSurface(width, height, backend) if surface is None else surface
+            self._surface.make_current()
             self._mjr = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_50)
             mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self._mjr)
             self._scene = mj.MjvScene(model, maxgeom=model.ngeom + 16)
@@ -220,7 +259,9 @@ class Offscreen:
     def render(self, data: Any, option: Any, camera: Any, *, segment: bool = False) -> np.ndarray:
         """(H, W, 3) uint8, top row first; with ``segment`` each geom is drawn in its id colour."""
         mj = self._mj
-        self._context.make_current()
+        if self._surface is None:
+            raise RenderError("the offscreen renderer is closed")
+        self._surface.make_current()
         mj.mjv_updateScene(self._model, data, option, None, camera, mj.mjtCatBit.mjCAT_ALL, self._scene)
         flags = self._scene.flags
         saved = flags.copy()
@@ -251,15 +292,16 @@ class Offscreen:
         return objid[ids], objtype[ids]
 
     def close(self) -> None:
-        context, self._context = self._context, None
+        """Free the model's GL resources, and the GL context if it is this renderer's own."""
+        surface, self._surface = self._surface, None
         mjr, self._mjr = self._mjr, None
         try:
-            if mjr is not None and context is not None:
-                context.make_current()
+            if mjr is not None and surface is not None and not surface.closed:
+                surface.make_current()
                 mjr.free()
         finally:
-            if context is not None:
-                context.free()
+            if surface is not None and self._owns_surface:
+                surface.close()
 
 
 # ---------------------------------------------------------------------------------------
@@ -345,20 +387,42 @@ class Truth:
 
 
 
-def open_offscreen(mj: Any, model: Any, width: int, height: int) -> Offscreen:
-    """An :class:`Offscreen` renderer for ``model`` on the backend of this process (``MUJOCO_GL``
-    if set, else the one probed once per process: probing EGL again would terminate the display
-    ``mujoco.egl`` holds); :class:`RenderError` says what to install when it cannot be made."""
-    backend = os.environ.get("MUJOCO_GL", "").strip().lower() or _backend_for_this_process()
+def _render_backend() -> str:
+    """``MUJOCO_GL`` if set, else the backend probed once per process (probing EGL again
+    would terminate the display ``mujoco.egl`` holds)."""
+    return os.environ.get("MUJOCO_GL", "").strip().lower() or _backend_for_this_process()
+
+
+def _cannot_render(backend: str, exc: BaseException) -> RenderError:
+    packages = _GL_PACKAGES.get(backend, f"{_GL_PACKAGES['egl']} (EGL) or {_GL_PACKAGES['osmesa']} (osmesa)")
+    return RenderError(
+        f"MuJoCo cannot render offscreen with MUJOCO_GL={backend!r} ({type(exc).__name__}: {exc}); "
+        f"install `apt install {packages}`, or set MUJOCO_GL to 'egl' or 'osmesa', "
+        "or build the world with render=False"
+    )
+
+
+def open_gl_surface(width: int, height: int) -> GLSurface:
+    """A :class:`GLSurface` on the backend of this process, to hand to several
+    :func:`open_offscreen` calls in turn; :class:`RenderError` says what to install."""
+    mj = _import_mujoco(render=True)
+    backend = _render_backend()
     try:
-        return Offscreen(mj, model, width, height, backend)
+        return GLSurface(width, height, backend)
     except (ImportError, RuntimeError, OSError, AttributeError, mj.FatalError) as exc:
-        packages = _GL_PACKAGES.get(backend, f"{_GL_PACKAGES['egl']} (EGL) or {_GL_PACKAGES['osmesa']} (osmesa)")
-        raise RenderError(
-            f"MuJoCo cannot render offscreen with MUJOCO_GL={backend!r} ({type(exc).__name__}: {exc}); "
-            f"install `apt install {packages}`, or set MUJOCO_GL to 'egl' or 'osmesa', "
-            "or build the world with render=False"
-        ) from exc
+        raise _cannot_render(backend, exc) from exc
+
+
+def open_offscreen(mj: Any, model: Any, width: int, height: int, surface: GLSurface | None = None) -> Offscreen:
+    """An :class:`Offscreen` renderer for ``model`` in ``surface``, or in a GL context of its
+    own on the backend of this process (``MUJOCO_GL`` if set, else the probed one);
+    :class:`RenderError` says what to install when it cannot be made."""
+    backend = surface.backend if surface is not None else _render_backend()
+    try:
+        return Offscreen(mj, model, width, height, backend, surface)
+    except (ImportError, RuntimeError, OSError, AttributeError, mj.FatalError) as exc:
+        raise _cannot_render(backend, exc) from exc
+
 
 class SimWorld:
     """A MuJoCo world with the robot in it. Not thread-safe: use it from the loop's thread.

@@ -317,6 +317,7 @@ def write_dataset(out: Path, plan: Plan, *, generator: dict[str, Any] | None = N
 
     dataset.json is written last, so a folder without it is an unfinished dataset.
     """
+    from drivers.sim.engine import open_gl_surface
     from drivers.sim.mjcf import LABELS
     from drivers.sim.world import ROOM_KINDS, load_world
     from robot.config import Config
@@ -334,30 +335,32 @@ def write_dataset(out: Path, plan: Plan, *, generator: dict[str, Any] | None = N
     objects = 0
     t0 = time.perf_counter()
     render_s = 0.0
-    for name, spec in specs.items():
-        for seed in plan.seeds:
-            split = plan.split_of(name, seed)
-            episode = out / split / f"{name}-s{seed}"
-            (episode / "rgb").mkdir(parents=True, exist_ok=True)
-            (episode / "labels").mkdir(parents=True, exist_ok=True)
-            lines = []
-            with EpisodeRenderer(
-                spec, body, seed, augment_fraction=plan.augment, keep_looks=plan.looks == "fixed",
-                height_jitter_m=plan.height_jitter_m, pitch_jitter_deg=plan.pitch_jitter_deg,
-            ) as renderer:
-                for _ in range(per_episode):
-                    r0 = time.perf_counter()
-                    frame = renderer.render()
-                    render_s += time.perf_counter() - r0
-                    _write_png(episode / "rgb" / f"{frame.record['frame']}.png", frame.rgb)
-                    _write_png(episode / "labels" / f"{frame.record['frame']}.png", frame.labels)
-                    lines.append(json.dumps(frame.record, separators=(",", ":")))
-                    objects += len(frame.record["objects"])
-                    done += 1
-                    if progress is not None:
-                        progress(f"{split}/{name}-s{seed}", done, total)
-            (episode / "index.jsonl").write_text("\n".join(lines) + "\n", encoding="utf-8")
-            counts[split] += per_episode
+    # one GL context for every episode: a fresh one costs each episode's first model ~0.18 s
+    with open_gl_surface(body.camera_width_px, body.camera_height_px) as surface:
+        for name, spec in specs.items():
+            for seed in plan.seeds:
+                split = plan.split_of(name, seed)
+                episode = out / split / f"{name}-s{seed}"
+                (episode / "rgb").mkdir(parents=True, exist_ok=True)
+                (episode / "labels").mkdir(parents=True, exist_ok=True)
+                lines = []
+                with EpisodeRenderer(
+                    spec, body, seed, augment_fraction=plan.augment, keep_looks=plan.looks == "fixed",
+                    height_jitter_m=plan.height_jitter_m, pitch_jitter_deg=plan.pitch_jitter_deg, surface=surface,
+                ) as renderer:
+                    for _ in range(per_episode):
+                        r0 = time.perf_counter()
+                        frame = renderer.render()
+                        render_s += time.perf_counter() - r0
+                        _write_png(episode / "rgb" / f"{frame.record['frame']}.png", frame.rgb)
+                        _write_png(episode / "labels" / f"{frame.record['frame']}.png", frame.labels)
+                        lines.append(json.dumps(frame.record, separators=(",", ":")))
+                        objects += len(frame.record["objects"])
+                        done += 1
+                        if progress is not None:
+                            progress(f"{split}/{name}-s{seed}", done, total)
+                (episode / "index.jsonl").write_text("\n".join(lines) + "\n", encoding="utf-8")
+                counts[split] += per_episode
     elapsed = time.perf_counter() - t0
     cam = renderer.nominal
     meta = {

@@ -573,12 +573,13 @@ def _camera_quat(mj: Any, pitch_deg: float) -> np.ndarray:
     return quat
 
 
-def _offscreen(mj: Any, model: Any, width: int, height: int) -> Any:
-    """The engine's offscreen renderer on its own GL context, from the backend SimWorld uses
-    (``MUJOCO_GL`` if set, else the probed one), whoever imported mujoco first."""
+def _offscreen(mj: Any, model: Any, width: int, height: int, surface: Any = None) -> Any:
+    """The engine's offscreen renderer in ``surface`` (a :class:`drivers.sim.engine.GLSurface`)
+    or on its own GL context, from the backend SimWorld uses (``MUJOCO_GL`` if set, else the
+    probed one), whoever imported mujoco first."""
     from drivers.sim.engine import open_offscreen
 
-    return open_offscreen(mj, model, width, height)
+    return open_offscreen(mj, model, width, height, surface)
 
 
 @dataclass
@@ -589,12 +590,18 @@ class Frame:
 
 
 class EpisodeRenderer:
-    """Renders the frames of one (world, seed) episode; use as a context manager."""
+    """Renders the frames of one (world, seed) episode; use as a context manager.
+
+    ``surface`` (:func:`drivers.sim.engine.open_gl_surface`) is a GL context to draw in that
+    outlives the episode: a run of many episodes keeps one and saves the fresh context's
+    first-model cost (about 0.18 s with Mesa) on every episode after the first. The pixels are
+    the same either way.
+    """
 
     def __init__(
         self, spec: WorldSpec, body: RobotBody, seed: int, *, augment_fraction: float = 0.4,
         height_jitter_m: float = CAMERA_HEIGHT_JITTER_M, pitch_jitter_deg: float = CAMERA_PITCH_JITTER_DEG,
-        keep_looks: bool = False,
+        keep_looks: bool = False, surface: Any = None,
     ) -> None:
         from drivers.sim.engine import SimWorld
 
@@ -612,7 +619,7 @@ class EpisodeRenderer:
 
         self._mj = mujoco
         m = self.sim.model
-        self._renderer = _offscreen(mujoco, m, body.camera_width_px, body.camera_height_px)
+        self._renderer = _offscreen(mujoco, m, body.camera_width_px, body.camera_height_px, surface)
         self._option = mujoco.MjvOption()
         self._option.geomgroup[:] = 0
         self._option.geomgroup[[GROUP_WORLD, GROUP_ROBOT, GROUP_TAPE, GROUP_FLOOR]] = 1
