@@ -50,7 +50,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LABELS", "Collision", "ObstacleState", "RenderError", "SimWorld", "Truth",
-    "GLSurface", "Offscreen", "choose_gl_backend", "open_gl_surface", "open_offscreen", "sonar_ray_directions", "wheel_target_speed_m_s",
+    "GLSurface", "Offscreen", "choose_gl_backend", "open_gl_surface", "open_offscreen", "sonar_ray_directions",
+    "wheel_target_speed_m_s",
 ]
 
 #: a sonar return counts only if the angle between the ray and the surface normal is below
@@ -194,8 +195,8 @@ class GLSurface:
     """A GL context of MuJoCo's Python package (``mujoco.egl``/``osmesa``/``glfw``) that
     :class:`Offscreen` renderers draw in, one model after another.
 
-    With Mesa the first ``MjrContext`` made in a fresh GL context costs about 0.18 s (its
-    shaders are compiled then), a later one in the same context about 0.02 s: a job that
+    With Mesa the first ``MjrContext`` made in a fresh GL context costs about 0.18 s, a later
+    one in the same context about 0.02 s (measured with llvmpipe, docs/datasets.md): a job that
     renders many short-lived models (``robot dataset``, one model per episode) keeps one
     surface for all of them. Not thread-safe: GL contexts are current per thread.
     """
