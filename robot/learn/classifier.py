@@ -49,10 +49,8 @@ from robot.learn.folders import (
 )
 from robot.perception.classify import BACKGROUND, classifier_input, crop_box
 
-#: input side of LeNet-5 (``--size`` chooses another; the layers stay LeNet-5's)
-SIZE = 32
 #: ``robot train classifier``'s defaults: the shipped model's recipe (models/classifier.json,
-#: ``training.command``)
+#: ``training.command``); the crop side is LeNet-5's input (32 in LeCun's), the layers stay LeNet-5's
 DEFAULT_SIZE = 48
 DEFAULT_EPOCHS = 20
 #: background crops whose label image holds more than this fraction of obstacle pixels are redrawn
@@ -248,7 +246,7 @@ def _counts(part: Crops, classes: tuple[str, ...]) -> dict[str, int]:
 # -- the network --------------------------------------------------------------------------------
 
 
-def build_model(classes: int, size: int = SIZE) -> Any:
+def build_model(classes: int, size: int) -> Any:
     """LeNet-5 with ReLU and max pooling on ``size`` x ``size`` crops (logits; the export adds the softmax)."""
     from torch import nn
 
