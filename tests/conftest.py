@@ -32,7 +32,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         items[:] = [item for item in items if item.get_closest_marker("hw") is None]
 
 
-
 def _fresh_factory(factory: MockFactory) -> Iterator[MockFactory]:
     try:
         yield factory

@@ -404,7 +404,6 @@ def test_sonar_readings_csv(tmp_path):
 TRIGGER, ECHO = "GPIO23", "GPIO24"
 
 
-
 def echo_widths_s(echo_pin) -> list[float]:
     """The high times of a mock pin, from its own state history."""
     return [now.timestamp for before, now in zip(echo_pin.states, echo_pin.states[1:], strict=False) if before.state and not now.state]

@@ -56,7 +56,6 @@ def sim_config(tmp_path: Path) -> Path:
     )
 
 
-
 def rows_by_name(rows: list[check.Row]) -> dict[str, check.Row]:
     return {row.name: row for row in rows}
 

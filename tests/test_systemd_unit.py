@@ -207,7 +207,6 @@ def gpio_config(tmp_path: Path) -> Path:
     return path
 
 
-
 def test_motor_pins_left_high_by_a_dead_process_are_driven_low(mock_factory: MockFactory) -> None:
     pins = (17, 18, 22, 27)
     for number in (17, 22):  # what a killed process leaves: two bridge inputs still high

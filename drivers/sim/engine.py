@@ -387,7 +387,6 @@ class Truth:
 # the world
 
 
-
 def _render_backend() -> str:
     """``MUJOCO_GL`` if set, else the backend probed once per process (probing EGL again
     would terminate the display ``mujoco.egl`` holds)."""

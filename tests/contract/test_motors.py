@@ -360,7 +360,6 @@ async def check_link_loss_raises_motor_link_lost(rig: MotorsRig) -> None:
 LINK_CONTRACT = (check_link_loss_raises_motor_link_lost,)
 
 
-
 #: every backend the contract runs on, and how to build its rig
 RIGS: dict[str, Callable[[MockFactory], MotorsRig]] = {
     "gpio-robot-mock": lambda factory: GpioRig(factory, "gpio-robot-mock"),

@@ -33,7 +33,6 @@ def command(left: float, right: float, t: float = 0.0) -> WheelCommand:
     return WheelCommand(t=t, left=left, right=right)
 
 
-
 def pin_states(factory: MockFactory, names) -> dict[str, float]:
     return {name: float(factory.pin(name).state) for name in names}
 

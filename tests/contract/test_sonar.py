@@ -188,7 +188,6 @@ SURROUNDINGS = (check_sees_the_reflector_at_its_distance, check_facing_nothing_i
 # -- the backends ----------------------------------------------------------------------------
 
 
-
 def mock_hcsr04(factory: MockFactory, echo_time_s: float = ECHO_TIME_S, **kwargs) -> HCSR04:
     """An HC-SR04 on a ``MockTriggerPin`` that answers every ping with an ``echo_time_s`` pulse.
 
