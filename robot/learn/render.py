@@ -27,7 +27,7 @@ import math
 import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +46,9 @@ from drivers.sim.world import (
     wall_shape,
 )
 from robot.errors import UsageError
+
+if TYPE_CHECKING:
+    from drivers.sim.engine import GLSurface
 
 #: obstacle classes a dataset labels (the detector's and classifier's classes), in label order
 OBSTACLE_CLASSES: tuple[str, ...] = ("box", "bin", "chair", "person")
@@ -573,10 +576,10 @@ def _camera_quat(mj: Any, pitch_deg: float) -> np.ndarray:
     return quat
 
 
-def _offscreen(mj: Any, model: Any, width: int, height: int, surface: Any = None) -> Any:
-    """The engine's offscreen renderer in ``surface`` (a :class:`drivers.sim.engine.GLSurface`)
-    or on its own GL context, from the backend SimWorld uses (``MUJOCO_GL`` if set, else the
-    probed one), whoever imported mujoco first."""
+def _offscreen(mj: Any, model: Any, width: int, height: int, surface: GLSurface | None = None) -> Any:
+    """The engine's offscreen renderer in ``surface`` or on its own GL context, from the
+    backend SimWorld uses (``MUJOCO_GL`` if set, else the probed one), whoever imported
+    mujoco first."""
     from drivers.sim.engine import open_offscreen
 
     return open_offscreen(mj, model, width, height, surface)
@@ -601,7 +604,7 @@ class EpisodeRenderer:
     def __init__(
         self, spec: WorldSpec, body: RobotBody, seed: int, *, augment_fraction: float = 0.4,
         height_jitter_m: float = CAMERA_HEIGHT_JITTER_M, pitch_jitter_deg: float = CAMERA_PITCH_JITTER_DEG,
-        keep_looks: bool = False, surface: Any = None,
+        keep_looks: bool = False, surface: GLSurface | None = None,
     ) -> None:
         from drivers.sim.engine import SimWorld
 
