@@ -17,10 +17,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from robot.bench_kernels import PI4_FACTOR
-from robot.inference import MODELS_DIR, OnnxModel, read_card
+from robot.inference import MODELS_DIR, OnnxModel, latency_ms, read_card
 
 #: obstacles per frame the classifier and the position MLP are costed for
 CROPS_PER_FRAME = 4
@@ -31,21 +29,6 @@ BUDGET_CORES = 3
 PER_FRAME = {"segment": 1, "detector": 1, "classifier": CROPS_PER_FRAME, "position": CROPS_PER_FRAME, "place": 1}
 
 
-def _median_ms(model: OnnxModel, batch: int, repeats: int) -> tuple[float, float]:
-    import time
-
-    shapes = [tuple(batch if isinstance(d, str) else d for d in spec.shape) for spec in model.card.inputs]
-    inputs = [np.random.default_rng(0).random(shape).astype(spec.dtype) for shape, spec in zip(shapes, model.card.inputs, strict=True)]
-    for _ in range(5):
-        model.run(*inputs)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        model.run(*inputs)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(times)), float(np.percentile(times, 99))
-
-
 def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: int = 100) -> dict[str, Any]:
     """Each model in ``models_dir``: median and p99 ms at batch 1 on one thread and on
     ``threads`` threads, and at its per-frame batch on one thread."""
@@ -54,19 +37,18 @@ def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: i
     for path in sorted(folder.glob("*.onnx")):
         card = read_card(path)
         one = OnnxModel(path, threads=1, card=card)
-        median1, p991 = _median_ms(one, 1, repeats)
-        row: dict[str, Any] = {"median_ms": round(median1, 4), "p99_ms": round(p991, 4), "threads": 1}
+        single = latency_ms(one, repeats)
+        row: dict[str, Any] = {"median_ms": single["median"], "p99_ms": single["p99"], "threads": 1}
         if threads > 1:
             many = OnnxModel(path, threads=threads, card=card)
-            median_n, p99_n = _median_ms(many, 1, repeats)
-            row[f"threads_{threads}"] = {"median_ms": round(median_n, 4), "p99_ms": round(p99_n, 4)}
+            measured = latency_ms(many, repeats)
+            row[f"threads_{threads}"] = {"median_ms": measured["median"], "p99_ms": measured["p99"]}
         batch = PER_FRAME.get(path.stem, 1)
         if card.preprocess.get("mirror_average"):
             batch *= 2  # the classifier runs each crop and its mirror image (robot.perception.classify)
             row["mirror_average"] = True
         if batch > 1:
-            median_b, _ = _median_ms(one, batch, repeats)
-            row[f"batch_{batch}_median_ms"] = round(median_b, 4)
+            row[f"batch_{batch}_median_ms"] = latency_ms(one, repeats, batch=batch)["median"]
         row["per_frame_ms"] = row.get(f"batch_{batch}_median_ms", row["median_ms"])
         row["pi4_ms_estimate"] = round(row["per_frame_ms"] * PI4_FACTOR, 3)
         out[path.stem] = row

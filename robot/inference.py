@@ -212,12 +212,14 @@ def load_model(name_or_path: str | Path, *, threads: int = 1) -> OnnxModel:
     return OnnxModel(path, threads=threads)
 
 
-def latency_ms(model: OnnxModel, repeats: int = 50, warmup: int = 5) -> dict[str, float]:
-    """Median and p99 of ``repeats`` runs on a zero input of the card's shape (batch 1)."""
+def latency_ms(model: OnnxModel, repeats: int = 50, warmup: int = 5, batch: int = 1) -> dict[str, float]:
+    """Median and p99 in ms of ``repeats`` runs (after ``warmup``) on a fixed random input of
+    the card's shape, ``batch`` in its dynamic batch dimension."""
     import time
 
-    shapes = [tuple(1 if isinstance(d, str) else d for d in spec.shape) for spec in model.card.inputs]
-    inputs = [np.zeros(shape, dtype=spec.dtype) for shape, spec in zip(shapes, model.card.inputs, strict=True)]
+    rng = np.random.default_rng(0)
+    shapes = [tuple(batch if isinstance(d, str) else d for d in spec.shape) for spec in model.card.inputs]
+    inputs = [rng.random(shape).astype(spec.dtype) for shape, spec in zip(shapes, model.card.inputs, strict=True)]
     for _ in range(warmup):
         model.run(*inputs)
     times = []
