@@ -196,6 +196,59 @@ def test_runtime_classifier_runs_frames_in_bgr_like_the_trainer(trained: tuple[P
         estimate.place = "office"  # type: ignore[misc]
 
 
+def test_a_band_model_trains_evaluates_and_runs_on_its_rows_only(tmp_path: Path) -> None:
+    from robot.eval import place as place_eval
+    from robot.learn import place
+    from robot.perception.place import PlaceClassifier
+
+    # the fixture's walls (the upper half) tell the kinds apart; a model of the upper quarter only
+    data = write_fixture_dataset(tmp_path / "data")
+    out = tmp_path / "band.onnx"
+    metrics = place.train(train_args("place", data, out, "--rows", "0:0.25", "--size", "32x16", "--epochs", "6",
+                                     "--batch-size", "8"))
+    card = read_card(out)
+    assert card.preprocess["rows"] == [0.0, 0.25] and card.inputs[0].shape == ("batch", 3, 16, 32)
+    assert metrics["accuracy"] >= 0.9
+    result = place_eval.evaluate(eval_args(data, out))
+    assert result["accuracy"] == metrics["accuracy"] and result["confusion"] == metrics["confusion"]
+    # at run time the frame is cut the same way: the other three quarters do not count
+    classifier = PlaceClassifier(OnnxModel(out))
+    h, w = SIZE[1], SIZE[0]
+    for upper, lower in (("corridor", "office"), ("office", "corridor")):
+        rgb = np.zeros((h, w, 3), np.uint8)
+        rgb[: h // 4], rgb[h // 4 :] = WALL[upper], WALL[lower]
+        frame = Frame(t=1.0, seq=1, bgr=np.ascontiguousarray(rgb[:, :, ::-1]), gray=cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        assert classifier.classify(frame).place == upper
+
+
+def test_place_input_cuts_the_cards_rows_before_shrinking() -> None:
+    from robot.perception.place import place_input
+
+    image = np.zeros((240, 320, 3), np.uint8)
+    image[:120] = (200, 0, 0)
+    image[120:] = (0, 0, 200)
+    pre = {"size": [64, 24], "scale": 1 / 255, "mean": [0, 0, 0], "std": [1, 1, 1], "rows": [0.5, 1.0]}
+    x = place_input(image, pre)
+    assert x.shape == (1, 3, 24, 64)
+    assert np.allclose(x[0, 0], 0) and np.allclose(x[0, 2], 200 / 255)
+    whole = place_input(image, {**pre, "rows": [0.0, 1.0]})
+    assert whole[0, 0, :10].mean() == pytest.approx(200 / 255) and whole[0, 2, -10:].mean() == pytest.approx(200 / 255)
+    assert np.array_equal(place_input(image, {k: v for k, v in pre.items() if k != "rows"}), whole)
+
+
+def test_a_card_with_bad_rows_is_refused_naming_the_file(trained: tuple[Path, Path, dict], tmp_path: Path) -> None:
+    from robot.perception.place import PlaceClassifier
+
+    _, out, _ = trained
+    copy = tmp_path / "rows.onnx"
+    copy.write_bytes(out.read_bytes())
+    card = json.loads(out.with_suffix(".json").read_text())
+    card["preprocess"]["rows"] = [0.6, 0.4]
+    copy.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ModelError, match=r"rows\.onnx: preprocess\.rows must be \[top, bottom\].*got \[0\.6, 0\.4\]"):
+        PlaceClassifier(OnnxModel(copy))
+
+
 def test_a_model_of_another_task_is_refused(trained: tuple[Path, Path, dict], tmp_path: Path) -> None:
     from robot.perception.place import PlaceClassifier
 
@@ -314,13 +367,17 @@ def test_room_classes_tell_one_buildings_rooms_apart(tmp_path: Path) -> None:
         place.load_place_data(folders, (32, 24), holdout=0.2, seed=0, key="room")
 
 
-def test_size_flag_is_checked() -> None:
-    from robot.learn.place import _size
+def test_size_and_rows_flags_are_checked() -> None:
+    from robot.learn.place import _rows, _size
 
     assert _size("64x48") == (64, 48)
     for bad in ("64", "8x8", "axb"):
         with pytest.raises(argparse.ArgumentTypeError, match="--size"):
             _size(bad)
+    assert _rows("0.5:1") == (0.5, 1.0)
+    for bad in ("0.5", "a:b", "0.6:0.4", "0:1.2", "-0.1:1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="--rows"):
+            _rows(bad)
 
 
 def test_reads_what_robot_dataset_writes(tmp_path: Path) -> None:

@@ -214,6 +214,7 @@ def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.folders import is_rendered_dataset, open_class_folder, scored_selection
     from robot.learn.place import folder_part, rendered_split
+    from robot.perception.place import input_rows
 
     path = Path(args.model) if args.model else MODELS_DIR / "place.onnx"
     model = OnnxModel(path, threads=1)
@@ -226,13 +227,14 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     if args.data is None and not data.is_dir():
         raise UsageError(f"`robot eval place` needs --data DIR (the card's dataset {str(data)!r} is not here)")
     size = tuple(card.preprocess["size"])
+    rows = input_rows(card.preprocess, str(path))
     if is_rendered_dataset(data):
-        part = rendered_split(data, "test", card.classes, size, key=str(card.dataset.get("classes_from", "place")))
+        part = rendered_split(data, "test", card.classes, size, key=str(card.dataset.get("classes_from", "place")), rows=rows)
         split, views = "test", rendered_views(data, "test")
     else:
         folder = open_class_folder(data)
         indices, split, remap = scored_selection(folder, card, data, path)
-        part = folder_part(folder, indices, size)
+        part = folder_part(folder, indices, size, rows)
         part.labels = remap[part.labels]
         views = None
     if not len(part):

@@ -3,8 +3,9 @@
 Three blocks: two 3x3 convolutions with 64 filters (stride 1), two 5x5 with 128 (stride 2),
 two 5x5 with 256 (stride 2), ReLU after each, average pooling after each block, then the dense
 layer on the flattened features; Adam with learning rate 0.0005, cross-entropy. The input is
-the whole camera frame shrunk to ``--size`` (default 32x24, area averaging), RGB, normalised
-per channel by the training set's mean and standard deviation. The exported graph ends in a
+the whole camera frame (or the band of rows ``--rows`` names) shrunk to ``--size`` (default
+32x24, area averaging), RGB, normalised per channel by the training set's mean and standard
+deviation. The exported graph ends in a
 softmax: it returns one probability per place class.
 
 Data (``--data``):
@@ -40,7 +41,7 @@ from robot.learn.folders import (
     rendered_frames,
     stratified_split,
 )
-from robot.perception.place import place_input, shrink
+from robot.perception.place import FULL_FRAME, place_input, shrink
 
 #: (W, H) of the committed model's input: 1/10 of the 320x240 camera frame
 DEFAULT_SIZE = (32, 24)
@@ -64,8 +65,21 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _rows(text: str) -> tuple[float, float]:
+    try:
+        top, bottom = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rows must be TOP:BOTTOM, fractions of the frame height (e.g. 0.5:1); got {text!r}") from None
+    if not 0.0 <= top < bottom <= 1.0:
+        raise argparse.ArgumentTypeError(f"--rows needs 0 <= TOP < BOTTOM <= 1; got {text!r}")
+    return top, bottom
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=_size, default=DEFAULT_SIZE, help="input WxH (default 32x24)")
+    p.add_argument("--rows", type=_rows, default=FULL_FRAME,
+                   help="the band of the frame the model sees, TOP:BOTTOM as fractions of the height "
+                        "(default 0:1, the whole frame; 0.5:1 the lower half, the floor nearest the robot)")
     p.add_argument("--epochs", type=int, default=12, help="passes over the training images (default 12)")
     p.add_argument("--batch-size", type=int, default=64, help="default 64")
     p.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (default 0.0005, paper 000)")
@@ -113,7 +127,7 @@ def _stack(images: list[np.ndarray], size: tuple[int, int]) -> np.ndarray:
 
 
 def rendered_split(root: Path, split: str, classes: tuple[str, ...], size: tuple[int, int], every: int = 1,
-                   key: str = "place") -> PlaceImages:
+                   key: str = "place", rows: tuple[float, float] = FULL_FRAME) -> PlaceImages:
     """The frames of ``split``, labelled by their record's ``key`` (``place`` or ``room``)."""
     index = {name: i for i, name in enumerate(classes)}
     images, labels, lighting, sources = [], [], [], []
@@ -126,15 +140,16 @@ def rendered_split(root: Path, split: str, classes: tuple[str, ...], size: tuple
                 f"{folder / 'index.jsonl'}: frame {record['frame']}: {key} {place!r} is not one of {list(classes)}"
             )
         path = frame_image(folder, record)
-        images.append(shrink(read_rgb(path), size))
+        images.append(shrink(read_rgb(path), size, rows))
         labels.append(index[place])
         lighting.append(lighting_bin(record))
         sources.append(str(path))
     return PlaceImages(_stack(images, size), np.asarray(labels, np.int64), lighting, sources)
 
 
-def folder_part(folder: ClassFolder, indices: np.ndarray, size: tuple[int, int]) -> PlaceImages:
-    images = [shrink(read_rgb(folder.paths[i]), size) for i in indices]
+def folder_part(folder: ClassFolder, indices: np.ndarray, size: tuple[int, int],
+                rows: tuple[float, float] = FULL_FRAME) -> PlaceImages:
+    images = [shrink(read_rgb(folder.paths[i]), size, rows) for i in indices]
     return PlaceImages(
         _stack(images, size), folder.labels[indices].copy(), [None] * len(indices), [str(folder.paths[i]) for i in indices]
     )
@@ -158,7 +173,7 @@ def room_classes(root: Path) -> tuple[str, ...]:
 
 
 def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: int, every: int = 1,
-                    key: str = "place") -> PlaceData:
+                    key: str = "place", rows: tuple[float, float] = FULL_FRAME) -> PlaceData:
     root = Path(root)
     if is_rendered_dataset(root):
         meta = read_meta(root)
@@ -169,9 +184,9 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
             if len(classes) < 2:
                 raise UsageError(f"{root / 'dataset.json'}: `places` must list at least two room kinds; got {list(classes)}")
         splits = {
-            "train": rendered_split(root, "train", classes, size, every, key),
-            "val": rendered_split(root, "val", classes, size, key=key),
-            "test": rendered_split(root, "test", classes, size, key=key),
+            "train": rendered_split(root, "train", classes, size, every, key, rows),
+            "val": rendered_split(root, "val", classes, size, key=key, rows=rows),
+            "test": rendered_split(root, "test", classes, size, key=key, rows=rows),
         }
         for name, part in splits.items():
             if not len(part):
@@ -199,7 +214,7 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
         "holdout_seed": seed,
         "frames": {"train": len(kept), "held-out": len(held)},
     }
-    return PlaceData(folder.classes, {"train": folder_part(folder, kept, size), "held-out": folder_part(folder, held, size)}, dataset, "held-out")
+    return PlaceData(folder.classes, {"train": folder_part(folder, kept, size, rows), "held-out": folder_part(folder, held, size, rows)}, dataset, "held-out")
 
 
 # -- the network --------------------------------------------------------------------------------
@@ -245,7 +260,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             f"{args.every}, {args.lr}"
         )
     size = tuple(args.size)
-    data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every, key=args.classes)
+    rows = tuple(args.rows)
+    data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every, key=args.classes,
+                           rows=rows)
     train_part = data.splits["train"]
     # the frames stay uint8 (a view, NCHW) and each batch is made float in `prepare`, as the
     # classifier's crops
@@ -262,8 +279,10 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "mean": [round(float(v), 6) for v in mean],
         "std": [round(float(v), 6) for v in std],
         "layout": "NCHW",
-        "resize": "cv2.INTER_AREA, whole frame",
+        "resize": "cv2.INTER_AREA, whole frame" if rows == FULL_FRAME else "cv2.INTER_AREA, the band of rows",
     }
+    if rows != FULL_FRAME:
+        preprocess["rows"] = list(rows)
     val = data.splits.get("val")
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
 

@@ -1,7 +1,8 @@
 """Which kind of room the robot is in: paper 000's localisation CNN on the camera frame.
 
 The model (``models/place.onnx``, trained by ``robot train place``, docs/models.md) takes the
-whole frame shrunk to the card's ``preprocess.size`` (W, H), RGB, scaled by ``scale`` (with
+frame (or the band of rows the card's ``preprocess.rows`` names, as fractions of the height from
+the top: ``[0.5, 1.0]`` is the lower half) shrunk to the card's ``preprocess.size`` (W, H), RGB, scaled by ``scale`` (with
 ``normalise: "image"`` standardised per image and channel first) and normalised per channel by
 ``mean`` / ``std``, in NCHW layout, and returns one probability per
 place class. :func:`place_input` is that preprocessing; the trainer and ``robot eval place``
@@ -20,11 +21,16 @@ import numpy as np
 from robot.inference import ModelCard, ModelError, OnnxModel
 from robot.state import Frame
 
+#: ``preprocess.rows`` of a card without one: the whole frame
+FULL_FRAME = (0.0, 1.0)
+
 
 def place_input(rgb: np.ndarray | list[np.ndarray], preprocess: dict[str, Any]) -> np.ndarray:
-    """(N, 3, H, W) float32 model input from one (h, w, 3) uint8 RGB image or a list of them."""
+    """(N, 3, H, W) float32 model input from one (h, w, 3) uint8 RGB image or a list of them
+    (frames, or images already cut and shrunk to the input size by :func:`shrink`)."""
     images = [rgb] if isinstance(rgb, np.ndarray) else list(rgb)
     width, height = (int(v) for v in preprocess["size"])
+    rows = input_rows(preprocess)
     scale = float(preprocess.get("scale", 1.0 / 255.0))
     mean = np.asarray(preprocess.get("mean", (0.0, 0.0, 0.0)), np.float32).reshape(1, 3, 1, 1)
     std = np.asarray(preprocess.get("std", (1.0, 1.0, 1.0)), np.float32).reshape(1, 3, 1, 1)
@@ -32,7 +38,7 @@ def place_input(rgb: np.ndarray | list[np.ndarray], preprocess: dict[str, Any]) 
     for i, image in enumerate(images):
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"place_input: expected (H, W, 3) uint8 RGB images; got {image.shape} {image.dtype}")
-        batch[i] = shrink(image, (width, height))
+        batch[i] = shrink(image, (width, height), rows)
     x = batch.transpose(0, 3, 1, 2).astype(np.float32) * np.float32(scale)
     if preprocess.get("normalise") == "image":
         # each image by its own per-channel mean and standard deviation: the light level and
@@ -41,10 +47,26 @@ def place_input(rgb: np.ndarray | list[np.ndarray], preprocess: dict[str, Any]) 
     return ((x - mean) / std).astype(np.float32)
 
 
-def shrink(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``image`` resized to ``size`` (W, H) with area averaging (the card's resampling)."""
+def input_rows(preprocess: dict[str, Any], where: str = "place card") -> tuple[float, float]:
+    """The band of the frame a card's model sees: ``preprocess.rows`` (top, bottom), fractions
+    of the height with 0 <= top < bottom <= 1; the whole frame when the card has none. A bad
+    value is a :class:`ModelError` naming ``where``."""
+    rows = preprocess.get("rows", FULL_FRAME)
+    if not (isinstance(rows, list | tuple) and len(rows) == 2 and all(isinstance(v, int | float) for v in rows)
+            and 0.0 <= rows[0] < rows[1] <= 1.0):
+        raise ModelError(f"{where}: preprocess.rows must be [top, bottom] with 0 <= top < bottom <= 1; got {rows!r}")
+    return float(rows[0]), float(rows[1])
+
+
+def shrink(image: np.ndarray, size: tuple[int, int], rows: tuple[float, float] = FULL_FRAME) -> np.ndarray:
+    """The band ``rows`` (fractions of the height, top first) of ``image`` resized to ``size``
+    (W, H) with area averaging (the card's resampling). An image already at ``size`` is taken as
+    cut and shrunk before and returned as it is."""
     if (image.shape[1], image.shape[0]) == tuple(size):
         return image
+    if tuple(rows) != FULL_FRAME:
+        h = image.shape[0]
+        image = image[int(round(h * rows[0])) : int(round(h * rows[1]))]
     return cv2.resize(image, tuple(size), interpolation=cv2.INTER_AREA)
 
 
@@ -114,6 +136,7 @@ class PlaceClassifier:
             raise ModelError(f"{model.path}: not a place model (card task {card.task!r}, {len(card.classes)} classes)")
         if card.preprocess.get("channels", "rgb") != "rgb":
             raise ModelError(f"{model.path}: place models take RGB input; the card says {card.preprocess.get('channels')!r}")
+        input_rows(card.preprocess, str(model.path))
         self.model = model
         self.classes = card.classes
         self.preprocess = card.preprocess
