@@ -2,9 +2,9 @@
 
 The model (``models/place.onnx``, trained by ``robot train place``, docs/models.md) takes the
 frame (or the band of rows the card's ``preprocess.rows`` names, as fractions of the height from
-the top: ``[0.5, 1.0]`` is the lower half) shrunk to the card's ``preprocess.size`` (W, H), RGB, scaled by ``scale`` (with
-``normalise: "image"`` standardised per image and channel first) and normalised per channel by
-``mean`` / ``std``, in NCHW layout, and returns one probability per
+the top: ``[0.5, 1.0]`` is the lower half) shrunk to the card's ``preprocess.size`` (W, H), RGB,
+scaled by ``scale`` (with ``normalise: "image"`` standardised per image and channel first) and
+normalised per channel by ``mean`` / ``std``, in NCHW layout, and returns one probability per
 place class. :func:`place_input` is that preprocessing; the trainer and ``robot eval place``
 use the same function, so what was trained is what runs.
 """
