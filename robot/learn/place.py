@@ -5,8 +5,7 @@ two 5x5 with 256 (stride 2), ReLU after each, average pooling after each block, 
 layer on the flattened features; Adam with learning rate 0.0005, cross-entropy. The input is
 the whole camera frame (or the band of rows ``--rows`` names) shrunk to ``--size`` (default
 32x24, area averaging), RGB, normalised per channel by the training set's mean and standard
-deviation. The exported graph ends in a
-softmax: it returns one probability per place class.
+deviation. The exported graph ends in a softmax: it returns one probability per place class.
 
 Data (``--data``):
 
