@@ -272,10 +272,13 @@ def export_onnx(
     output_names: list[str],
     dynamic_batch: bool = True,
     scales: tuple[float, ...] | None = None,
+    reference: Any = None,
 ) -> float:
     """Export ``model`` (eval mode) to ``path``, check it, and return the largest absolute
     difference between PyTorch's and onnxruntime's outputs on ``examples``, each output's divided
-    by its entry in ``scales`` (default 1): <= PARITY_ATOL, else :class:`UsageError`."""
+    by its entry in ``scales`` (default 1): <= PARITY_ATOL, else :class:`UsageError`. The
+    PyTorch outputs are ``reference``'s when given (the trained module, when ``model`` is its
+    form rewritten for inference), else ``model``'s."""
     path = Path(path)
     scales = scales if scales is not None else (1.0,) * len(output_names)
     if len(scales) != len(output_names) or not all(s > 0 for s in scales):
@@ -296,7 +299,7 @@ def export_onnx(
             dynamic_shapes=dynamic_shapes, optimize=True, verbose=False,
         )
         program.save(str(path), external_data=False)
-        expected = model(*examples)
+        expected = (reference.eval() if reference is not None else model)(*examples)
     onnx.checker.check_model(onnx.load(str(path)), full_check=True)
     expected = expected if isinstance(expected, tuple | list) else (expected,)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
@@ -308,6 +311,66 @@ def export_onnx(
                           for name, d, s in zip(output_names, diffs, scales, strict=True))
         raise UsageError(f"{path}: onnxruntime's outputs differ from PyTorch's by more than {PARITY_ATOL:g}: {parts}")
     return worst
+
+
+def load_onnx_weights(model: Any, path: str | Path, convert: Any = None) -> None:
+    """Put the weights of ``path``, an ONNX file :func:`export_onnx` wrote from a module of
+    ``model``'s architecture, back into ``model`` (left in eval mode), so an exported model can
+    be exported again in a newer graph without training it again. The export folded each batch
+    norm into the convolution before it (``NAME.weight`` and ``NAME.weight_bias``): such a norm
+    becomes the identity plus the folded bias. ``convert`` (name -> array, in place) maps a
+    graph rewritten for inference back to the training module's tensors. Every parameter must
+    be found, with its shape."""
+    torch = require_torch()
+    import onnx
+    from google.protobuf.message import DecodeError
+    from onnx import numpy_helper
+
+    path = Path(path)
+    try:
+        graph = onnx.load(str(path)).graph
+    except (OSError, DecodeError, ValueError) as exc:
+        raise UsageError(f"{path}: cannot read the ONNX model: {exc}") from exc
+    stored = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    if convert is not None:
+        convert(stored)
+    modules = dict(model.named_modules())
+    loaded: set[str] = set()
+
+    def put(tensor: Any, key: str, value: np.ndarray) -> None:
+        if tuple(tensor.shape) != value.shape:
+            raise UsageError(f"{path}: initializer {key!r} has shape {list(value.shape)}; the network expects "
+                             f"{list(tensor.shape)}")
+        with torch.no_grad():
+            tensor.copy_(torch.from_numpy(np.array(value, copy=True)))
+
+    for name, module in modules.items():
+        if not isinstance(module, torch.nn.Conv2d | torch.nn.ConvTranspose2d | torch.nn.Linear):
+            continue
+        for part in ("weight", "bias"):
+            if getattr(module, part) is not None and f"{name}.{part}" in stored:
+                put(getattr(module, part), f"{name}.{part}", stored[f"{name}.{part}"])
+                loaded.add(f"{name}.{part}")
+        # the module after it in its nn.Sequential ("a.0" -> "a.1")
+        parent, _, index = name.rpartition(".")
+        after = (f"{parent}." if parent else "") + str(int(index) + 1) if index.isdigit() else ""
+        norm = modules.get(after)
+        folded = f"{name}.weight_bias"
+        if folded in stored and not isinstance(norm, torch.nn.BatchNorm2d):
+            raise UsageError(f"{path}: {folded!r} is a folded batch norm, but {name!r} is not followed by one")
+        if isinstance(norm, torch.nn.BatchNorm2d) and f"{name}.weight" in stored:
+            # folded into the convolution; the exporter drops a folded bias that is all zeros
+            put(norm.bias, folded, stored.get(folded, np.zeros(norm.num_features, np.float32)))
+            with torch.no_grad():
+                norm.weight.fill_(1.0)
+                norm.running_mean.zero_()
+                norm.running_var.fill_(1.0 - norm.eps)
+            loaded.update(f"{after}.{p}" for p in ("weight", "bias"))
+    missing = sorted(set(dict(model.named_parameters())) - loaded)
+    if missing:
+        raise UsageError(f"{path}: no weights for {len(missing)} of the network's parameters, e.g. {missing[:3]}: "
+                         "not exported from this architecture")
+    model.eval()
 
 
 def onnx_specs(path: str | Path) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
