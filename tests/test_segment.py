@@ -327,3 +327,47 @@ def test_the_detector_shares_the_followers_network_and_needs_its_obstacle_class(
     seg = net.segment(frame)
     assert (seg.t, seg.seq, seg.size) == (2.5, frame.seq, (320, 240))
     assert seg.mask(1).shape == (240, 320) and seg.mask(1).dtype == bool
+
+
+def test_the_exported_graph_is_the_trained_unet_rewritten_and_loads_back(tmp_path: Path) -> None:
+    import torch
+
+    from robot.learn.common import load_onnx_weights
+
+    torch.manual_seed(1)
+    model = learn.build_unet(5, (4, 8, 8)).eval()
+    with torch.no_grad():
+        model.head.bias.uniform_(-1, 1)  # a bias that differs within each 2x2 cell
+    x = torch.rand(2, 3, 48, 64)
+    rewritten = learn.export_form(model)
+    np.testing.assert_allclose(rewritten(x).detach().numpy(), model(x).detach().numpy(), atol=1e-5)
+    from robot.learn.common import export_onnx
+
+    export_onnx(rewritten, (x,), tmp_path / "s.onnx", input_names=["image"], output_names=["logits"], reference=model)
+    import onnx
+
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "s.onnx")).graph.node}
+    assert "DepthToSpace" not in ops and "Transpose" not in ops  # no pixel (un)shuffle left in the graph
+    back = learn.build_unet(5, (4, 8, 8))
+    load_onnx_weights(back, tmp_path / "s.onnx", convert=learn.from_export_form)
+    for (name, a), b in zip(model.state_dict().items(), back.state_dict().values(), strict=True):
+        if "running" not in name and "num_batches" not in name and not name.startswith("down.0.1"):
+            np.testing.assert_allclose(b.numpy(), a.numpy(), atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(back(x).detach().numpy(), model(x).detach().numpy(), atol=1e-5)
+
+
+def test_from_onnx_exports_a_trained_model_again_keeping_its_training_record(tmp_path: Path) -> None:
+    data = write_robot_dataset(tmp_path / "ds")
+    first = tmp_path / "seg.onnx"
+    learn.train(train_args(data, first, *TINY))
+    again = tmp_path / "again.onnx"
+    metrics = learn.train(train_args(data, again, *TINY, "--from-onnx", str(first)))
+    old, new = read_card(first), read_card(again)
+    assert new.training["history"] == old.training["history"] and new.dataset == old.dataset
+    assert new.training["exported_again"]["from"] == str(first) and len(new.training["exported_again"]["sha256"]) == 64
+    assert new.training["onnx_parity_max_abs"] <= 1e-4 and metrics["iou"] == pytest.approx(old.metrics["iou"], abs=1e-3)
+    x = np.random.default_rng(0).random((1, 3, 48, 64), np.float32)
+    a, b = (OnnxModel(p, threads=1).run(x)[0] for p in (first, again))
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    with pytest.raises(UsageError, match="--from-onnx"):
+        learn.train(train_args(data, tmp_path / "x.onnx", *TINY, "--from-onnx", str(tmp_path / "missing.onnx")))

@@ -22,6 +22,7 @@ skip connections concatenated) works at half the input's resolution, and the hea
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -66,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=10, help="passes over the training images (default 10)")
     p.add_argument("--batch-size", type=int, default=16, help="images per step (default 16)")
     p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate, one-cycle schedule (default 0.003)")
+    p.add_argument("--from-onnx", type=Path, default=None, metavar="FILE",
+                   help="do not train: export again the weights of FILE (a model this command wrote; its card gives "
+                        "the training record) in the current graph, and score it")
     p.add_argument("--max-train", type=int, default=0, help="use at most this many training frames, seeded (0: all)")
 
 
@@ -361,6 +365,71 @@ def build_unet(classes: int, widths: tuple[int, ...]) -> Any:
     return UNet()
 
 
+def export_form(model: Any) -> Any:
+    """The trained U-Net as the exported graph computes it, the same function with two memory
+    moves fewer (docs/models.md, ``## segment``): pixel unshuffle and the first 3x3 convolution
+    become one 6x6 stride-2 convolution of the image (the same weights, rearranged), and the
+    head's 1x1 convolution and pixel shuffle one 2x2 stride-2 transposed convolution plus a bias
+    repeating every 2x2 pixels. onnxruntime runs the U-Net 1.2x faster so (2.77 against 3.34 ms,
+    same run), within 1e-5 of the training form's logits. Parameter names stay those of ``model``
+    (``down.0.0``, ``head``), so :func:`from_export_form` can load the file back."""
+    from robot.learn.common import require_torch
+
+    torch = require_torch()
+    nn = torch.nn
+    first, head = model.down[0][0], model.head
+    width, classes = first.out_channels, model.classes
+    channels = first.in_channels // 4
+    stem = nn.Conv2d(channels, width, 6, stride=2, padding=2, bias=False)
+    # weight (o, c*4 + dy*2 + dx, di, dj) -> (o, c, 2*di + dy, 2*dj + dx)
+    w = first.weight.detach().view(width, channels, 2, 2, 3, 3).permute(0, 1, 4, 2, 5, 3)
+    unfold = nn.ConvTranspose2d(head.in_channels, classes, 2, stride=2, bias=False)
+    # weight (c*4 + dy*2 + dx, k, 1, 1) -> (k, c, dy, dx)
+    t = head.weight.detach()[:, :, 0, 0].view(classes, 2, 2, head.in_channels).permute(3, 0, 1, 2)
+    with torch.no_grad():
+        stem.weight.copy_(w.reshape(width, channels, 6, 6))
+        unfold.weight.copy_(t)
+
+    class ExportUNet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.down = nn.ModuleList([nn.Sequential(stem, *model.down[0][1:]), *model.down[1:]])
+            self.up, self.merge, self.head = model.up, model.merge, unfold
+            self.register_buffer("head_bias", head.bias.detach().view(1, classes, 2, 2).clone())
+
+        def forward(self, x: Any) -> Any:
+            skips = []
+            for level in self.down:
+                x = level(x)
+                skips.append(x)
+            for k in reversed(range(len(self.up))):
+                x = self.merge[k](torch.cat([self.up[k](x), skips[k]], 1))
+            return self.head(x) + self.head_bias.repeat(1, 1, x.shape[2], x.shape[3])
+
+    return ExportUNet().eval()
+
+
+def from_export_form(stored: dict[str, np.ndarray]) -> None:
+    """The inverse of :func:`export_form` on an exported file's tensors (name -> array, in
+    place), for :func:`robot.learn.common.load_onnx_weights`; files of the older graph (pixel
+    unshuffle and shuffle in the graph) already hold the training form and pass unchanged."""
+    first = stored.get("down.0.0.weight")
+    if first is not None and first.shape[2:] == (6, 6):
+        o, c = first.shape[:2]
+        stored["down.0.0.weight"] = first.reshape(o, c, 3, 2, 3, 2).transpose(0, 1, 3, 5, 2, 4).reshape(o, c * 4, 3, 3)
+    head = stored.get("head.weight")
+    if head is not None and head.shape[2:] == (2, 2):
+        k, classes = head.shape[:2]
+        # the exporter folds the repeated 2x2 bias into one constant (1, classes, H, W)
+        maps = [a for a in stored.values() if a.ndim == 4 and a.shape[:2] == (1, classes) and a.shape[2] % 2 == 0
+                and a.shape[3] % 2 == 0 and a.shape[2] >= 2]
+        if len(maps) != 1:
+            raise UsageError(f"the exported U-Net's head bias: expected one (1, {classes}, H, W) constant, found {len(maps)}")
+        bias = maps[0][0, :, :2, :2]
+        stored["head.weight"] = head.transpose(1, 2, 3, 0).reshape(classes * 4, k, 1, 1)
+        stored["head.bias"] = bias.reshape(classes * 4)
+
+
 # -- training -------------------------------------------------------------------------------------
 def _augment(torch: Any, x: Any, y: Any, gen: Any) -> tuple[Any, Any]:
     """Mirror, zoom-and-shift crops, brightness, contrast, gamma, colour cast, sensor noise.
@@ -474,8 +543,6 @@ def _subset(pairs: list[Pair], limit: int, seed: int) -> list[Pair]:
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
     """Train, export ``args.out`` with its card, score the ONNX model on the test split."""
-    import sys
-
     from robot.eval.segment import score_pairs
     from robot.inference import ModelCard, OnnxModel
     from robot.learn.common import (
@@ -500,6 +567,41 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         label_dir=args.label_dir, test_fraction=args.test_fraction, seed=args.seed,
     )
     seed_everything(args.seed, args.threads)
+    if args.from_onnx is not None:
+        model, training, trained_on = _weights_from(args.from_onnx, len(data.classes), widths)
+        training["exported_again"]["scored_on"] = str(args.data)
+        pairs = data.splits["test"] or data.splits["train"]
+        images = load_arrays(pairs[:2], data.lut, size)[0]
+    else:
+        model, training, images = _fit_from(args, data, size, widths)
+        trained_on = data.describe()
+    example = _normalise(torch, torch.from_numpy(images[:2]).permute(0, 3, 1, 2).float() / 255.0)
+    parity = export_onnx(export_form(model), (example,), args.out, input_names=["image"], output_names=["logits"],
+                         reference=model)
+    preprocess = {
+        "size": list(size), "channels": "rgb", "layout": "NCHW", "resize": "area", "scale": 1 / 255,
+        "mean": list(MEAN), "std": list(STD), "path_class": data.path_class,
+        "output": "logits at the input's resolution; bilinear to the image's, argmax",
+    }
+    inputs, outputs = onnx_specs(args.out)
+    card = ModelCard(name="segment", task="segmentation", inputs=inputs, outputs=outputs, preprocess=preprocess,
+                     classes=data.classes)
+    metrics = score_pairs(OnnxModel(args.out, threads=1, card=card), data, data.splits["test"])
+    metrics["train_frames"] = training["train_frames"]
+    finish_card(
+        args.out, name="segment", task="segmentation", preprocess=preprocess, classes=data.classes,
+        dataset=trained_on, training=training,
+        parameters=count_parameters(model), metrics=metrics, parity_max_abs=parity,
+    )
+    return metrics
+
+
+def _fit_from(args: argparse.Namespace, data: Any, size: tuple[int, int],
+              widths: tuple[int, ...]) -> tuple[Any, dict[str, Any], np.ndarray]:
+    """Train on ``data``'s train split (the val split picks the epoch): the model, the card's
+    training record and the training images."""
+    import sys
+
     t0 = time.perf_counter()
     train_pairs = _subset(data.splits["train"], args.max_train, args.seed)
     images, targets = load_arrays(train_pairs, data.lut, size)
@@ -514,30 +616,34 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         images, targets, len(data.classes), data.path_index, widths=widths, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed, val=val, log=log,
     )
-    train_s = time.perf_counter() - t0
-    example = _normalise(torch, torch.from_numpy(images[:2]).permute(0, 3, 1, 2).float() / 255.0)
-    parity = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["logits"])
-    preprocess = {
-        "size": list(size), "channels": "rgb", "layout": "NCHW", "resize": "area", "scale": 1 / 255,
-        "mean": list(MEAN), "std": list(STD), "path_class": data.path_class,
-        "output": "logits at the input's resolution; bilinear to the image's, argmax",
+    training = {
+        "architecture": f"U-Net, pixel unshuffle 2, levels {list(widths)}, concatenated skips, pixel shuffle head "
+                        "(exported as a 6x6 stride-2 convolution and a 2x2 transposed convolution)",
+        "loss": "categorical cross-entropy (paper 000 eq 29)", "optimiser": "Adam, one-cycle schedule",
+        "lr": args.lr, "epochs": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
+        "threads": args.threads, "train_frames": len(train_pairs), "val_frames": len(data.splits["val"]),
+        "augment": "mirror, zoom 0.75-1 with shift, brightness, contrast, gamma, colour cast, noise",
+        "seconds": round(time.perf_counter() - t0, 1), "history": history,
     }
-    inputs, outputs = onnx_specs(args.out)
-    card = ModelCard(name="segment", task="segmentation", inputs=inputs, outputs=outputs, preprocess=preprocess,
-                     classes=data.classes)
-    metrics = score_pairs(OnnxModel(args.out, threads=1, card=card), data, data.splits["test"])
-    metrics["train_frames"] = len(train_pairs)
-    finish_card(
-        args.out, name="segment", task="segmentation", preprocess=preprocess, classes=data.classes,
-        dataset=data.describe(),
-        training={
-            "architecture": f"U-Net, pixel unshuffle 2, levels {list(widths)}, concatenated skips, pixel shuffle head",
-            "loss": "categorical cross-entropy (paper 000 eq 29)", "optimiser": "Adam, one-cycle schedule",
-            "lr": args.lr, "epochs": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
-            "threads": args.threads, "train_frames": len(train_pairs), "val_frames": len(data.splits["val"]),
-            "augment": "mirror, zoom 0.75-1 with shift, brightness, contrast, gamma, colour cast, noise",
-            "seconds": round(train_s, 1), "history": history,
-        },
-        parameters=count_parameters(model), metrics=metrics, parity_max_abs=parity,
-    )
-    return metrics
+    return model, training, images
+
+
+def _weights_from(path: Path, classes: int, widths: tuple[int, ...]) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """``--from-onnx FILE``: FILE's weights in a U-Net of ``widths``, and FILE's training and
+    dataset records."""
+    from robot.inference import ModelError, read_card
+    from robot.learn.common import load_onnx_weights
+
+    path = Path(path)
+    try:
+        card = read_card(path)
+    except ModelError as exc:
+        raise UsageError(f"--from-onnx: {exc}") from exc
+    if card.name != "segment" or len(card.classes) != classes:
+        raise UsageError(f"--from-onnx {path}: a {card.name!r} model of {len(card.classes)} classes; expected a segment "
+                         f"model of {classes} (the --data's)")
+    model = build_unet(classes, widths)
+    load_onnx_weights(model, path, convert=from_export_form)
+    training = {k: v for k, v in card.training.items() if k != "onnx_parity_max_abs"}
+    training["exported_again"] = {"from": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    return model, training, dict(card.dataset)
