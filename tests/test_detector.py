@@ -303,3 +303,66 @@ def test_progressive_training_ends_at_the_final_size_and_records_the_plan(tmp_pa
     assert card.outputs[0].shape == ("batch", (192 // STRIDE) * (144 // STRIDE), 4)
     assert card.training["input_sizes"] == ["128x96"] * 3 + ["192x144"] * 5
     assert card.training["loss_history"][-1] < card.training["loss_history"][0]
+
+
+def test_export_size_exports_the_trained_weights_at_another_input(tmp_path: Path) -> None:
+    from robot.learn.detector import train
+    from robot.perception.detector import Detector
+
+    data = write_dataset(tmp_path / "d", frames=4)
+    out = tmp_path / "small.onnx"
+    train(train_args(data, out, size="128x96", epochs=1, strides="8,4", export_size="96x64"))
+    card = read_card(out)
+    assert card.inputs[0].shape == ("batch", 3, 64, 96) and card.preprocess["size"] == [96, 64]
+    assert card.outputs[0].shape == ("batch", 12 * 8 + 24 * 16, 4)
+    assert card.training["input_sizes"] == ["128x96"] and card.training["export_size"] == "96x64"
+    assert card.training["onnx_parity_units"] == "boxes / 96 px, scores"
+    frame = cv2.imread(str(next((data / "test").glob("*/rgb/000000.png"))))
+    boxes, _classes, _scores = Detector.load(out).detect_arrays(frame, score_threshold=0.0)
+    assert len(boxes)
+
+
+def test_from_onnx_exports_a_trained_detector_again_in_the_current_graph(tmp_path: Path) -> None:
+    from robot.inference import OnnxModel
+    from robot.learn.detector import preprocess, train
+
+    data = write_dataset(tmp_path / "d", frames=4)
+    first = tmp_path / "first.onnx"
+    metrics = train(train_args(data, first, size="128x96", epochs=1, strides="8,4"))
+    again = tmp_path / "again.onnx"
+    # the dataset flags a re-export needs are --data and the architecture's (size, strides)
+    again_metrics = train(train_args(data, again, size="128x96", strides="8,4", from_onnx=first))
+    old, new = read_card(first), read_card(again)
+    assert new.training["loss_history"] == old.training["loss_history"] and new.dataset == old.dataset
+    assert new.training["exported_again"]["from"] == str(first)
+    assert again_metrics["map50"] == pytest.approx(metrics["map50"], abs=1e-6)
+    frame = cv2.imread(str(next((data / "test").glob("*/rgb/000000.png"))))
+    x = preprocess(frame, (128, 96))
+    for a, b in zip(OnnxModel(first, threads=1).run(x), OnnxModel(again, threads=1).run(x), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    at_96 = tmp_path / "at96.onnx"
+    train(train_args(data, at_96, size="128x96", strides="8,4", from_onnx=again, export_size="96x64"))
+    assert read_card(at_96).preprocess["size"] == [96, 64]
+    with pytest.raises(UsageError, match="--from-onnx"):
+        train(train_args(data, tmp_path / "x.onnx", from_onnx=tmp_path / "none.onnx"))
+
+
+def test_a_re_export_records_the_training_command_with_its_export_flags(tmp_path: Path) -> None:
+    from robot.cli import main
+    from robot.commands.train import with_flag
+
+    assert with_flag(["train", "x", "--export-size", "1x1", "--a"], "--export-size", "2x2") == ["train", "x", "--a",
+                                                                                                  "--export-size", "2x2"]
+    assert with_flag(["train", "x", "--export-size=1x1"], "--export-size", None) == ["train", "x"]
+    data = write_dataset(tmp_path / "d", frames=4)
+    recipe = ["--size", "128x96", "--epochs", "1", "--strides", "8,4", "--progressive", "none", "--batch", "8",
+              "--threads", "1"]
+    first = tmp_path / "m" / "detector.onnx"
+    assert main(["train", "detector", "--data", str(data), *recipe, "--out", str(first), "--json"]) == 0
+    trained = read_card(first).training["command"]
+    assert trained == ["train", "detector", "--data", str(data), *recipe]
+    again = tmp_path / "again.onnx"
+    assert main(["train", "detector", "--data", str(data), "--size", "128x96", "--strides", "8,4", "--from-onnx",
+                 str(first), "--export-size", "96x64", "--out", str(again), "--json"]) == 0
+    # `robot train all` trains the weights again, then exports them at the re-export's size
+    assert read_card(again).training["command"] == [*trained, "--export-size", "96x64"]

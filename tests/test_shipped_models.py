@@ -54,6 +54,12 @@ def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> 
 
         assert shipped["progressive"] == default_progressive(parse_size(shipped["size"]), shipped["epochs"])
         differ.pop("progressive", None)
+        # --export-size not given means the shipped 240x176 for the default 256x192
+        from robot.learn.detector import default_export_size
+
+        if shipped["export_size"] is not None:
+            assert parse_size(shipped["export_size"]) == default_export_size(parse_size(shipped["size"]))
+            differ.pop("export_size", None)
     assert differ == {}
 
 
@@ -61,12 +67,12 @@ def test_shipped_detector_finds_the_obstacles_of_unseen_worlds(test_worlds: Path
     from robot.eval.detector import evaluate
 
     card = read_card(MODELS_DIR / "detector.onnx")
-    # the shipped recipe: 256x192 with the stride-4 branch (768 + 3072 cells)
-    assert card.preprocess["size"] == [256, 192] and card.preprocess["strides"] == [8, 4]
-    assert card.outputs[0].shape == ("batch", 3840, 4)
+    # the shipped recipe: trained at 256x192 with the stride-4 branch, exported at 240x176 (660 + 2640 cells)
+    assert card.preprocess["size"] == [240, 176] and card.preprocess["strides"] == [8, 4]
+    assert card.outputs[0].shape == ("batch", 3300, 4) and card.training["input_sizes"][-1] == "256x192"
     result = evaluate(argparse.Namespace(data=test_worlds, model=None))
     assert result["frames"] == 48 and result["objects"] >= 40
-    assert result["map50"] >= 0.8  # 0.912 on the 4800 test frames
+    assert result["map50"] >= 0.8  # 0.904 on the 4800 test frames
     assert result["recall"] >= 0.85
 
 

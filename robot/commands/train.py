@@ -63,15 +63,42 @@ def recorded_command(argv: list[str]) -> list[str]:
     return kept
 
 
+def with_flag(command: list[str], flag: str, value: str | None) -> list[str]:
+    """``command`` with ``flag``'s value set to ``value`` (dropped when None)."""
+    kept: list[str] = []
+    skip = False
+    for arg in command:
+        if skip:
+            skip = False
+        elif arg == flag:
+            skip = True
+        elif not arg.startswith(flag + "="):
+            kept.append(arg)
+    return kept + ([flag, value] if value is not None else [])
+
+
+#: flags that change how a model is exported, not how it is trained: a re-export
+#: (``--from-onnx``) records them on the command that trained the weights
+EXPORT_FLAGS: tuple[str, ...] = ("--export-size",)
+
+
 def _train(args: argparse.Namespace) -> dict:  # type: ignore[type-arg]
-    """Train ``args.model`` and record its command line (``args.argv``) in the card."""
+    """Train ``args.model`` and record its command line (``args.argv``) in the card. A re-export
+    (``--from-onnx FILE``) keeps the command that trained FILE's weights, with this run's
+    export flags, so ``robot train all`` trains them again rather than re-exporting."""
     metrics = importlib.import_module(f"robot.learn.{args.model}").train(args)
     argv = getattr(args, "argv", None)
     if argv:
         from robot.inference import read_card, write_card
 
         card = read_card(args.out)
-        write_card(args.out, replace(card, training={**card.training, "command": recorded_command(argv)}))
+        command = recorded_command(argv)
+        if getattr(args, "from_onnx", None) is not None and isinstance(card.training.get("command"), list):
+            command = card.training["command"]
+            for flag in EXPORT_FLAGS:
+                if hasattr(args, flag[2:].replace("-", "_")):
+                    command = with_flag(command, flag, getattr(args, flag[2:].replace("-", "_")))
+        write_card(args.out, replace(card, training={**card.training, "command": command}))
     return metrics
 
 

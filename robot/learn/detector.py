@@ -26,6 +26,7 @@ are not taught (nor counted as misses by ``robot eval detector``).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import math
 import sys
@@ -53,6 +54,10 @@ DEFAULT_STRIDES = "8,4"
 #: is smaller than ``--size`` and leaves epochs at ``--size``; ``--progressive none`` trains
 #: every epoch at ``--size``
 DEFAULT_PROGRESSIVE: tuple[tuple[int, int], int] = ((192, 144), 1)
+#: ``--export-size`` when not given, (``--size``, export size): the shipped model trains at
+#: 256x192 and is exported at 240x176 (0.85 of the time, mAP@0.5 0.904 against 0.912 on the
+#: held-out worlds: docs/models.md); any other ``--size`` is exported as trained
+DEFAULT_EXPORT: tuple[tuple[int, int], tuple[int, int]] = ((256, 192), (240, 176))
 #: ``--strides``: the head's scales, the stride-8 one always; 4 adds the small-box branch
 STRIDE_CHOICES: tuple[tuple[int, ...], ...] = ((8,), (8, 4))
 #: with the stride-4 branch, a box whose longer side is under this (input pixels) is taught
@@ -65,6 +70,12 @@ CENTRE_RADIUS = 1.5
 
 
 # -- data ---------------------------------------------------------------------------------------
+
+
+def default_export_size(size: tuple[int, int]) -> tuple[int, int]:
+    """The input the network trained at ``size`` is exported at when ``--export-size`` is not given."""
+    trained, exported = DEFAULT_EXPORT
+    return exported if tuple(size) == trained else tuple(size)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -230,23 +241,24 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE, strides
 
     class Head(nn.Module):
         """One level of the FPN: two depthwise-separable 3x3 blocks, then per cell the class
-        logits, the distances to the box's four sides (softplus x ``stride``) and the centre-ness;
-        returns the fused features too (the next, finer level builds on them)."""
+        logits, the distances to the box's four sides and the centre-ness (before their
+        activations); returns the fused features too (the next, finer level builds on them)."""
 
         def __init__(self, ch: int, stride: int) -> None:
             super().__init__()
             self.fuse = nn.Sequential(conv_bn(ch, ch, 3, groups=ch), conv_bn(ch, ch, 1),
                                       conv_bn(ch, ch, 3, groups=ch), conv_bn(ch, ch, 1))
-            self.cls = nn.Conv2d(ch, num_classes, 1)
-            self.reg = nn.Conv2d(ch, 4, 1)
-            self.ctr = nn.Conv2d(ch, 1, 1)
-            nn.init.constant_(self.cls.bias, -math.log(99.0))  # prior 0.01 (focal loss)
+            # per cell: the class logits, the distances to the four sides, the centre-ness (one
+            # convolution: one kernel and one layout change at run time instead of three)
+            self.pred = nn.Conv2d(ch, num_classes + 5, 1)
+            with torch.no_grad():
+                self.pred.bias[:num_classes] = -math.log(99.0)  # prior 0.01 (focal loss)
             self.stride = stride
 
-        def forward(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        def forward(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """The fused features and (N, classes + 5, H x W) before the activations."""
             f = self.fuse(p)
-            flat = lambda t: t.flatten(2).transpose(1, 2)  # noqa: E731 -- (N, C, H, W) -> (N, HW, C)
-            return f, flat(self.cls(f)), F.softplus(flat(self.reg(f))) * self.stride, flat(self.ctr(f))[..., 0]
+            return f, self.pred(f).flatten(2)
 
     class GhostDetector(nn.Module):
         def __init__(self) -> None:
@@ -265,29 +277,49 @@ def build_detector(num_classes: int, size: tuple[int, int] = INPUT_SIZE, strides
             self.lat2 = conv_bn(32, 32, 1) if 4 in strides else None
             self.down = conv_bn(64, 32, 1) if 4 in strides else None
             self.head4 = Head(32, 4) if 4 in strides else None
-            self.register_buffer("centres", torch.from_numpy(grid_centres(size, strides)))
+            # not in the state dict: the same weights serve any input size (--export-size)
+            self.register_buffer("centres", torch.from_numpy(grid_centres(size, strides)), persistent=False)
 
         def raw(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            """Per cell (stride-8 cells, then stride-4 ones) the class logits (N, A, classes),
+            the distances to the box's sides in input pixels (N, A, 4, softplus x the level's
+            stride) and the centre-ness logit (N, A)."""
             c2 = self.c3[1](self.c3[0](self.stem(x)))  # stride 4, 32 channels
             c3 = self.c3[2](c2)
             c4 = self.c4(c3)
             c4 = c4 + self.context(F.adaptive_avg_pool2d(c4, 1))
             p3 = self.lat3(c3) + F.interpolate(self.lat4(c4), size=c3.shape[-2:], mode="nearest")
-            f, cls, ltrb, ctr = self.head8(p3)
+            f, out = self.head8(p3)
+            levels = [(out, self.head8.stride)]
             if self.head4 is not None:
-                _, *fine = self.head4(self.lat2(c2) + F.interpolate(self.down(f), size=c2.shape[-2:], mode="nearest"))
-                cls, ltrb, ctr = (torch.cat([a, b], 1) for a, b in zip((cls, ltrb, ctr), fine, strict=True))
-            return cls, ltrb, ctr
+                _, fine = self.head4(self.lat2(c2) + F.interpolate(self.down(f), size=c2.shape[-2:], mode="nearest"))
+                levels.append((fine, self.head4.stride))
+            cells = torch.cat([o for o, _ in levels], 2).transpose(1, 2)  # (N, A, classes + 5)
+            stride = torch.cat([torch.full((o.shape[2], 1), float(s), dtype=cells.dtype) for o, s in levels])
+            nc = num_classes
+            return cells[..., :nc], F.softplus(cells[..., nc:nc + 4]) * stride, cells[..., nc + 4]
 
         def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             cls, ltrb, ctr = self.raw(x)
             c = self.centres
-            boxes = torch.stack([c[:, 0] - ltrb[..., 0], c[:, 1] - ltrb[..., 1],
-                                 c[:, 0] + ltrb[..., 2], c[:, 1] + ltrb[..., 3]], -1)
+            # x0 y0 x1 y1 = (cx, cy, cx, cy) + (-l, -t, r, b): one multiply-add, not four gathers
+            sides = torch.tensor([-1.0, -1.0, 1.0, 1.0], dtype=ltrb.dtype)
+            boxes = torch.cat([c, c], 1) + ltrb * sides
             scores = torch.sqrt(torch.sigmoid(cls) * torch.sigmoid(ctr)[..., None])
             return boxes, scores
 
     return GhostDetector()
+
+
+def joined_heads(stored: dict[str, np.ndarray]) -> None:
+    """A detector file of the older graph (three 1x1 convolutions per head, ``cls``, ``reg`` and
+    ``ctr``) as the current one (``pred``: their outputs in that order), in place, for
+    :func:`robot.learn.common.load_onnx_weights`."""
+    for head in ("head8", "head4"):
+        parts = [f"{head}.{name}" for name in ("cls", "reg", "ctr")]
+        if all(f"{p}.weight" in stored and f"{p}.bias" in stored for p in parts):
+            for end in ("weight", "bias"):
+                stored[f"{head}.pred.{end}"] = np.concatenate([stored.pop(f"{p}.{end}") for p in parts])
 
 
 def assign(centres: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
@@ -331,6 +363,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="use at most this many frames per split (quick runs)")
     parser.add_argument("--size", default=DEFAULT_SIZE,
                         help=f"network input WxH, multiples of 16 (default {DEFAULT_SIZE})")
+    parser.add_argument("--export-size", default=None, metavar="WxH",
+                        help="export the trained network at this input (multiples of 16; the network is fully "
+                             f"convolutional; default {DEFAULT_EXPORT[1][0]}x{DEFAULT_EXPORT[1][1]} for --size "
+                             f"{DEFAULT_EXPORT[0][0]}x{DEFAULT_EXPORT[0][1]}, the shipped model, else --size)")
+    parser.add_argument("--from-onnx", type=Path, default=None, metavar="FILE",
+                        help="do not train: export again the weights of FILE (a model this command wrote; its card "
+                             "gives the training record) in the current graph and at --export-size, and score it")
     parser.add_argument("--strides", default=DEFAULT_STRIDES, help=f"the head's scales: 8 or 8,4 (default {DEFAULT_STRIDES}: "
                         f"a stride-4 branch for boxes under {SMALL_BOX_PX:g} px on their longer side)")
     parser.add_argument("--progressive", default=None, metavar="WxH:N[,WxH:N]",
@@ -390,9 +429,6 @@ def centreness(torch: Any, centres: Any, boxes: Any) -> Any:
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
     from robot.learn.common import (
-        count_parameters,
-        export_onnx,
-        finish_card,
         require_torch,
         seed_everything,
     )
@@ -402,9 +438,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         if value < 1:
             raise UsageError(f"{flag} must be at least 1; got {value}")
     size = parse_size(args.size)
+    export_size = parse_size(args.export_size) if args.export_size else default_export_size(size)
     plan = parse_progressive(args.progressive, size, args.epochs)
     strides = parse_strides(args.strides)
     from robot.learn.dataset import index_hash, open_dataset
+
+    if args.from_onnx is not None:
+        return _export_again(args, export_size)
 
     dataset = open_dataset(args.data)
     meta = dataset.meta
@@ -464,15 +504,78 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         print(f"detector epoch {_epoch + 1}/{args.epochs} at {epoch_size[0]}x{epoch_size[1]}: loss {history[-1]}",
               file=sys.stderr, flush=True)
     model = model.to(memory_format=torch.contiguous_format).eval()
-    example = torch.from_numpy(preprocess(cv2.imread(str(train_set["paths"][0])), size).repeat(2, axis=0))
-    box_units = max(size)  # boxes are input pixels: compared as fractions of the input's larger side (common.py)
-    worst = export_onnx(model, (example,), args.out, input_names=["image"], output_names=["boxes", "scores"],
-                        scales=(float(box_units), 1.0))
+    training = {"epochs": args.epochs, "batch": args.batch, "optimiser": "AdamW (weight decay 5e-4)", "lr": args.lr,
+                "schedule": "one-cycle", "loss": "focal (classes) + centre-ness-weighted GIoU (boxes) + BCE (centre-ness)",
+                "augment": "horizontal flip", "input_sizes": [f"{w}x{h}" for w, h in plan], "seed": args.seed,
+                "loss_history": history,
+                "architecture": "GhostNet backbone to stride 16 + global context, FPN to stride 8"
+                                + (f" and 4 (boxes under {SMALL_BOX_PX:g} px there)" if 4 in strides else "")
+                                + ", FCOS-style head per stride"}
+    dataset_card = {"path": str(args.data), "format": meta.get("format"),
+                    "hash": meta.get("hash") or index_hash(Path(args.data)), "splits": meta.get("splits", {}),
+                    "frames": {"train": len(train_set["images"]), "val": val_frames},
+                    "ignored": f"boxes with a side < {MIN_SIDE_PX} px", "limit": args.limit}
+    return _export_and_score(args, model, classes, strides, export_size, training, dataset_card, val_frames)
 
+
+def _export_again(args: argparse.Namespace, export_size: tuple[int, int]) -> dict[str, Any]:
+    """``--from-onnx FILE``: FILE's weights in a network built from its card, exported again."""
+    from robot.inference import ModelError, read_card
+    from robot.learn.common import load_onnx_weights
+    from robot.learn.dataset import open_dataset
+
+    source = Path(args.from_onnx)
+    try:
+        card = read_card(source)
+    except ModelError as exc:
+        raise UsageError(f"--from-onnx: {exc}") from exc
+    if card.name != "detector":
+        raise UsageError(f"--from-onnx {source}: its card is a {card.name!r} model's; expected a detector")
+    strides = tuple(int(s) for s in card.preprocess.get("strides", [STRIDE]))
+    classes = list(card.classes)
+    model = build_detector(len(classes), export_size, strides)
+    load_onnx_weights(model, source, convert=joined_heads)
+    again = {"from": str(source), "sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "scored_on": str(args.data)}
+    training = {**card.training, "exported_again": again}
+    for key in ("onnx_parity_max_abs", "onnx_parity_units", "export_size"):
+        training.pop(key, None)
+    dataset = open_dataset(args.data)
+    if list(dataset.meta.get("obstacle_classes") or []) != classes:
+        raise UsageError(f"--data {args.data}: obstacle_classes {dataset.meta.get('obstacle_classes')} differ from "
+                         f"{source}'s classes {classes}")
+    # the validation figures stay those of the training's own val split
+    return _export_and_score(args, model, classes, strides, export_size, training, dict(card.dataset), 0,
+                             val_metrics=card.metrics.get("val"))
+
+
+def _export_and_score(args: argparse.Namespace, model: Any, classes: list[str], strides: tuple[int, ...],
+                      size: tuple[int, int], training: dict[str, Any], dataset_card: dict[str, Any],
+                      val_frames: int, val_metrics: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Export ``model``'s weights at input ``size`` to ``args.out``, score it on the val and
+    test splits of ``args.data``, and write the card."""
     from robot.eval.detector import score_split
     from robot.inference import ModelCard, OnnxModel
-    from robot.learn.common import onnx_specs
+    from robot.learn.common import (
+        count_parameters,
+        export_onnx,
+        finish_card,
+        onnx_specs,
+        require_torch,
+    )
+    from robot.learn.dataset import open_dataset
     from robot.perception.detector import Detector
+
+    torch = require_torch()
+    exported = build_detector(len(classes), size, strides)
+    exported.load_state_dict(model.state_dict())
+    first = next(iter(open_dataset(args.data).frames("test")), None) or next(iter(open_dataset(args.data).frames("train")))
+    image = cv2.imread(str(first.rgb_path))
+    if image is None:
+        raise UsageError(f"{first.rgb_path}: cannot read the frame's image")
+    example = torch.from_numpy(preprocess(image, size).repeat(2, axis=0))
+    box_units = max(size)  # boxes are input pixels: compared as fractions of the input's larger side (common.py)
+    worst = export_onnx(exported.eval(), (example,), args.out, input_names=["image"], output_names=["boxes", "scores"],
+                        scales=(float(box_units), 1.0))
 
     preprocess_card = {"size": list(size), "channels": "rgb", "scale": 1 / 255, "mean": [0, 0, 0], "std": [1, 1, 1],
                        "layout": "NCHW", "resize": "cv2.INTER_AREA from the BGR frame", "strides": list(strides),
@@ -480,10 +583,12 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                        "score_threshold": SCORE_THRESHOLD, "nms_iou": IOU_THRESHOLD}
     inputs, outputs = onnx_specs(args.out)
     card = ModelCard("detector", "detect", inputs, outputs, preprocess=preprocess_card, classes=tuple(classes))
-    metrics: dict[str, Any] = {"train_loss_last": history[-1]}
+    metrics: dict[str, Any] = {"train_loss_last": training["loss_history"][-1]}
     if val_frames:
         val = score_split(Detector(OnnxModel(args.out, threads=1, card=card)), args.data, "val", classes, limit=args.limit)
         metrics["val"] = {k: val[k] for k in ("map50", "map50_95", "precision", "recall")}
+    elif val_metrics is not None:
+        metrics["val"] = val_metrics
     test = score_split(Detector(OnnxModel(args.out, threads=1, card=card)), args.data, "test", classes, limit=args.limit)
     if test["frames"]:
         metrics.update({k: test[k] for k in ("map50", "map50_95", "precision", "recall", "per_class", "fps", "fps_pi4_estimate")})
@@ -493,16 +598,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         task="detect obstacles (one-stage, anchor-free)",
         preprocess=preprocess_card,
         classes=classes,
-        dataset={"path": str(args.data), "format": meta.get("format"), "hash": meta.get("hash") or index_hash(Path(args.data)),
-                 "splits": meta.get("splits", {}), "frames": {"train": len(train_set["images"]), "val": val_frames},
-                 "ignored": f"boxes with a side < {MIN_SIDE_PX} px", "limit": args.limit},
-        training={"epochs": args.epochs, "batch": args.batch, "optimiser": "AdamW (weight decay 5e-4)", "lr": args.lr,
-                  "schedule": "one-cycle", "loss": "focal (classes) + centre-ness-weighted GIoU (boxes) + BCE (centre-ness)",
-                  "augment": "horizontal flip", "onnx_parity_units": f"boxes / {box_units} px, scores",
-                  "input_sizes": [f"{w}x{h}" for w, h in plan], "seed": args.seed, "loss_history": history,
-                  "architecture": "GhostNet backbone to stride 16 + global context, FPN to stride 8"
-                                  + (f" and 4 (boxes under {SMALL_BOX_PX:g} px there)" if 4 in strides else "")
-                                  + ", FCOS-style head per stride"},
+        dataset=dataset_card,
+        training={**training, "export_size": f"{size[0]}x{size[1]}", "onnx_parity_units": f"boxes / {box_units} px, scores"},
         parameters=count_parameters(model),
         metrics=metrics,
         parity_max_abs=worst,
