@@ -131,7 +131,8 @@ def bench_stage(width: int, height: int, *, repeats: int = 300, seed: int = 0) -
     }
 
 
-def bench_all(*, repeats: int = 200, seed: int = 0, model_threads: int = 1, models_dir: Path | None = None) -> dict[str, Any]:
+def bench_all(*, repeats: int = 200, seed: int = 0, model_threads: int = 1, models_dir: Path | None = None,
+              camera_hz: float = 30.0, place_hz: float = 2.0) -> dict[str, Any]:
     """``robot bench``: every kernel, the whole detection stage at 320x240 and 640x480, each
     ONNX model, and the whole per-frame perception projected to the Pi 4."""
     from robot.bench_kernels import bench_kernels
@@ -141,5 +142,6 @@ def bench_all(*, repeats: int = 200, seed: int = 0, model_threads: int = 1, mode
     for width, height in ((320, 240), (640, 480)):
         result["kernels"][f"detect_{width}x{height}"] = bench_stage(width, height, repeats=max(100, repeats), seed=seed)
     result["models"] = bench_models(models_dir=models_dir, threads=model_threads, repeats=max(20, repeats // 2))
-    result["perception"] = perception_budget(result["kernels"]["detect_320x240"]["median_ms"], result["models"])
+    result["perception"] = perception_budget(result["kernels"]["detect_320x240"]["median_ms"], result["models"],
+                                             camera_hz=camera_hz, place_hz=place_hz)
     return result

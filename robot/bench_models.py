@@ -2,13 +2,15 @@
 threads), and the whole per-frame perception projected to the Pi 4.
 
 The per-frame perception is every stage that runs on each camera frame: the DCT/DWT detection
-(the kernels' whole stage at 320x240), the U-Net, the detector, the classifier on the frame's
-obstacle crops and the position MLP on their boxes (``CROPS_PER_FRAME`` of each, batched; twice
-as many crops for a classifier whose card has ``mirror_average``), and
-the place classifier (it could run less often; it is counted on every frame here). The stages
-are independent jobs of the loop's compute pool, so the frame's time on ``cores`` cores is the
-makespan of the stages scheduled longest-first onto that many cores; the projection multiplies
-the time measured here by the device factor for numeric work (``PI4_FACTOR``, 10, documented in
+(the kernels' whole stage at 320x240), the U-Net (counted on every frame, although the path
+task runs it at ``[loop] path_hz``), the detector, the classifier on the frame's obstacle crops
+and the position MLP on their boxes (``CROPS_PER_FRAME`` of each, batched; twice as many crops
+for a classifier whose card has ``mirror_average``). The place classifier is a job of its own
+at ``[loop] place_hz`` (2 Hz: one frame in 15 at 30 Hz): ``place`` gives its cost, and the
+frame it lands on, scheduled with the per-frame stages, separately. The stages are independent
+jobs of the loop's compute pool, so the frame's time on ``cores`` cores is the makespan of the
+stages scheduled longest-first onto that many cores; the projection multiplies the time
+measured here by the device factor for numeric work (``PI4_FACTOR``, 10, documented in
 docs/architecture.md), an estimate, not a measurement on a Pi.
 """
 
@@ -25,8 +27,10 @@ CROPS_PER_FRAME = 4
 #: the Pi 4's frame budget (30 Hz) and the cores perception may use
 BUDGET_MS = 33.0
 BUDGET_CORES = 3
-#: models in the per-frame perception and how many inputs each gets per frame
+#: the models and how many inputs each gets on a frame it runs on
 PER_FRAME = {"segment": 1, "detector": 1, "classifier": CROPS_PER_FRAME, "position": CROPS_PER_FRAME, "place": 1}
+#: the models that run on every frame (the rest run at a rate of their own)
+EVERY_FRAME = ("segment", "detector", "classifier", "position")
 
 
 def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: int = 100) -> dict[str, Any]:
@@ -63,22 +67,30 @@ def schedule_ms(stages: dict[str, float], cores: int) -> float:
     return max(loads) if loads else 0.0
 
 
-def perception_budget(detect_ms: float, models: dict[str, Any]) -> dict[str, Any]:
-    """The per-frame perception here and projected to the Pi 4 on 1..3 cores."""
+def perception_budget(detect_ms: float, models: dict[str, Any], *, camera_hz: float = 30.0,
+                      place_hz: float = 2.0) -> dict[str, Any]:
+    """The per-frame perception here and projected to the Pi 4 on 1..3 cores, and (with a
+    place model) the frame the ``place_hz`` place job lands on."""
     stages = {"detection": detect_ms}
-    for name in PER_FRAME:
+    for name in EVERY_FRAME:
         if name in models:
             stages[name] = models[name]["per_frame_ms"]
     missing = sorted(set(PER_FRAME) - set(models))
+    out = {"stages_ms": {k: round(v, 4) for k, v in stages.items()}, "missing_models": missing,
+           **_frame(stages), "pi4_factor": PI4_FACTOR, "budget_ms": BUDGET_MS}
+    if "place" in models:
+        place_ms = models["place"]["per_frame_ms"]
+        out["place"] = {"ms": round(place_ms, 4), "hz": place_hz, "frames_per_run": round(camera_hz / place_hz, 2),
+                        "frame_with_place": _frame({**stages, "place": place_ms})}
+    return out
+
+
+def _frame(stages: dict[str, float]) -> dict[str, Any]:
     here = {c: round(schedule_ms(stages, c), 4) for c in (1, 2, 3)}
     pi4 = {c: round(v * PI4_FACTOR, 3) for c, v in here.items()}
     return {
-        "stages_ms": {k: round(v, 4) for k, v in stages.items()},
-        "missing_models": missing,
         "total_ms": round(sum(stages.values()), 4),
         "frame_ms": {f"cores_{c}": v for c, v in here.items()},
         "pi4_frame_ms_estimate": {f"cores_{c}": v for c, v in pi4.items()},
-        "pi4_factor": PI4_FACTOR,
-        "budget_ms": BUDGET_MS,
         "within_budget_on_3_cores": pi4[BUDGET_CORES] <= BUDGET_MS,
     }

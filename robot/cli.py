@@ -218,7 +218,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         cfg = load_config(args.config)
         models_dir = Path(cfg.models.dir) if cfg.models.dir else None
-        result = bench_all(repeats=args.repeats, model_threads=cfg.models.threads, models_dir=models_dir)
+        result = bench_all(repeats=args.repeats, model_threads=cfg.models.threads, models_dir=models_dir,
+                           camera_hz=cfg.loop.camera_hz, place_hz=cfg.loop.place_hz)
         if args.json:
             print(json.dumps(result, indent=2))
         else:
@@ -234,6 +235,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                 f"Pi 4 ~{p['pi4_frame_ms_estimate']['cores_3']} ms (x{p['pi4_factor']:g}, budget {p['budget_ms']:g} ms)"
                 + (f"; not yet trained: {', '.join(p['missing_models'])}" if p["missing_models"] else "")
             )
+            if "place" in p:
+                q = p["place"]
+                print(f"the frame with the place job ({q['ms']} ms at {q['hz']:g} Hz, one frame in {q['frames_per_run']:g}): "
+                      f"on 3 cores {q['frame_with_place']['frame_ms']['cores_3']} ms, "
+                      f"Pi 4 ~{q['frame_with_place']['pi4_frame_ms_estimate']['cores_3']} ms")
             for size in ("320x240", "640x480"):
                 row = result["kernels"][f"detect_{size}"]
                 print(

@@ -36,6 +36,23 @@ def test_bench_models_and_budget_on_a_small_model(tmp_path: Path) -> None:
     assert budget["missing_models"] == ["classifier", "detector", "place", "segment"]
     assert budget["pi4_frame_ms_estimate"]["cores_3"] == pytest.approx(budget["frame_ms"]["cores_3"] * 10, abs=0.01)
     assert budget["within_budget_on_3_cores"] == (budget["pi4_frame_ms_estimate"]["cores_3"] <= BUDGET_MS)
+    assert "place" not in budget
+
+
+def test_the_place_job_is_costed_on_the_frame_it_lands_on_not_on_every_frame() -> None:
+    rows = {name: {"per_frame_ms": ms} for name, ms in
+            {"segment": 2.5, "detector": 2.8, "classifier": 0.9, "position": 0.02, "place": 2.8}.items()}
+    budget = perception_budget(0.4, rows, camera_hz=30.0, place_hz=2.0)
+    assert set(budget["stages_ms"]) == {"detection", "segment", "detector", "classifier", "position"}
+    assert budget["missing_models"] == [] and budget["total_ms"] == pytest.approx(6.62)
+    assert budget["frame_ms"]["cores_3"] == pytest.approx(2.8)  # detector | segment | classifier + detection + position
+    assert budget["within_budget_on_3_cores"]
+    place = budget["place"]
+    assert place["ms"] == 2.8 and place["hz"] == 2.0 and place["frames_per_run"] == 15
+    # detector | place | segment, then the classifier onto the segment's core (3.4)
+    assert place["frame_with_place"]["frame_ms"]["cores_3"] == pytest.approx(3.4)
+    assert place["frame_with_place"]["pi4_frame_ms_estimate"]["cores_3"] == pytest.approx(34.0)
+    assert not place["frame_with_place"]["within_budget_on_3_cores"]
 
 
 def test_a_mirror_averaging_classifier_is_costed_for_twice_the_crops(tmp_path: Path) -> None:
