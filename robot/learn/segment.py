@@ -353,16 +353,22 @@ def build_unet(classes: int, widths: tuple[int, ...]) -> Any:
             self.head = nn.Conv2d(widths[0], classes * 4, 1)
 
         def forward(self, x: Any) -> Any:
-            x = nn.functional.pixel_unshuffle(x, 2)
-            skips = []
-            for level in self.down:
-                x = level(x)
-                skips.append(x)
-            for k in reversed(range(len(self.up))):
-                x = self.merge[k](torch.cat([self.up[k](x), skips[k]], 1))
+            x = _levels(torch, self, nn.functional.pixel_unshuffle(x, 2))
             return nn.functional.pixel_shuffle(self.head(x), 2)
 
     return UNet()
+
+
+def _levels(torch: Any, net: Any, x: Any) -> Any:
+    """The U-Net's levels on the folded input: down (keeping each level's output), then up,
+    each merged with its skip; the top level's features."""
+    skips = []
+    for level in net.down:
+        x = level(x)
+        skips.append(x)
+    for k in reversed(range(len(net.up))):
+        x = net.merge[k](torch.cat([net.up[k](x), skips[k]], 1))
+    return x
 
 
 def export_form(model: Any) -> Any:
@@ -398,12 +404,7 @@ def export_form(model: Any) -> Any:
             self.register_buffer("head_bias", head.bias.detach().view(1, classes, 2, 2).clone())
 
         def forward(self, x: Any) -> Any:
-            skips = []
-            for level in self.down:
-                x = level(x)
-                skips.append(x)
-            for k in reversed(range(len(self.up))):
-                x = self.merge[k](torch.cat([self.up[k](x), skips[k]], 1))
+            x = _levels(torch, self, x)
             return self.head(x) + self.head_bias.repeat(1, 1, x.shape[2], x.shape[3])
 
     return ExportUNet().eval()
