@@ -49,20 +49,6 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     every.set_defaults(func=run_all)
 
 
-def recorded_command(argv: list[str]) -> list[str]:
-    """``argv`` (``train MODEL ...``) without ``--out`` and ``--json``: what a card records."""
-    kept: list[str] = []
-    skip = False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg == "--out":
-            skip = True
-        elif not arg.startswith("--out=") and arg != "--json":
-            kept.append(arg)
-    return kept
-
-
 def with_flag(command: list[str], flag: str, value: str | None) -> list[str]:
     """``command`` with ``flag``'s value set to ``value`` (dropped when None)."""
     kept: list[str] = []
@@ -75,6 +61,11 @@ def with_flag(command: list[str], flag: str, value: str | None) -> list[str]:
         elif not arg.startswith(flag + "="):
             kept.append(arg)
     return kept + ([flag, value] if value is not None else [])
+
+
+def recorded_command(argv: list[str]) -> list[str]:
+    """``argv`` (``train MODEL ...``) without ``--out`` and ``--json``: what a card records."""
+    return [arg for arg in with_flag(argv, "--out", None) if arg != "--json"]
 
 
 #: flags that change how a model is exported, not how it is trained: a re-export
@@ -96,8 +87,9 @@ def _train(args: argparse.Namespace) -> dict:  # type: ignore[type-arg]
         if getattr(args, "from_onnx", None) is not None and isinstance(card.training.get("command"), list):
             command = card.training["command"]
             for flag in EXPORT_FLAGS:
-                if hasattr(args, flag[2:].replace("-", "_")):
-                    command = with_flag(command, flag, getattr(args, flag[2:].replace("-", "_")))
+                dest = flag[2:].replace("-", "_")
+                if hasattr(args, dest):
+                    command = with_flag(command, flag, getattr(args, dest))
         write_card(args.out, replace(card, training={**card.training, "command": command}))
     return metrics
 
