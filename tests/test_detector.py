@@ -322,34 +322,11 @@ def test_export_size_exports_the_trained_weights_at_another_input(tmp_path: Path
     assert len(boxes)
 
 
-def test_from_onnx_exports_a_trained_detector_again_in_the_current_graph(tmp_path: Path) -> None:
-    from robot.inference import OnnxModel
-    from robot.learn.detector import preprocess, train
-
-    data = write_dataset(tmp_path / "d", frames=4)
-    first = tmp_path / "first.onnx"
-    metrics = train(train_args(data, first, size="128x96", epochs=1, strides="8,4"))
-    again = tmp_path / "again.onnx"
-    # the dataset flags a re-export needs are --data and the architecture's (size, strides)
-    again_metrics = train(train_args(data, again, size="128x96", strides="8,4", from_onnx=first))
-    old, new = read_card(first), read_card(again)
-    assert new.training["loss_history"] == old.training["loss_history"] and new.dataset == old.dataset
-    assert new.training["exported_again"]["from"] == str(first)
-    assert again_metrics["map50"] == pytest.approx(metrics["map50"], abs=1e-6)
-    frame = cv2.imread(str(next((data / "test").glob("*/rgb/000000.png"))))
-    x = preprocess(frame, (128, 96))
-    for a, b in zip(OnnxModel(first, threads=1).run(x), OnnxModel(again, threads=1).run(x), strict=True):
-        np.testing.assert_allclose(a, b, atol=1e-4)
-    at_96 = tmp_path / "at96.onnx"
-    train(train_args(data, at_96, size="128x96", strides="8,4", from_onnx=again, export_size="96x64"))
-    assert read_card(at_96).preprocess["size"] == [96, 64]
-    with pytest.raises(UsageError, match="--from-onnx"):
-        train(train_args(data, tmp_path / "x.onnx", from_onnx=tmp_path / "none.onnx"))
-
-
-def test_a_re_export_records_the_training_command_with_its_export_flags(tmp_path: Path) -> None:
+def test_from_onnx_exports_trained_weights_again_and_records_the_training_command(tmp_path: Path) -> None:
     from robot.cli import main
     from robot.commands.train import with_flag
+    from robot.inference import OnnxModel
+    from robot.learn.detector import preprocess, train
 
     assert with_flag(["train", "x", "--export-size", "1x1", "--a"], "--export-size", "2x2") == ["train", "x", "--a",
                                                                                                   "--export-size", "2x2"]
@@ -361,8 +338,21 @@ def test_a_re_export_records_the_training_command_with_its_export_flags(tmp_path
     assert main(["train", "detector", "--data", str(data), *recipe, "--out", str(first), "--json"]) == 0
     trained = read_card(first).training["command"]
     assert trained == ["train", "detector", "--data", str(data), *recipe]
-    again = tmp_path / "again.onnx"
+    small = tmp_path / "small.onnx"
     assert main(["train", "detector", "--data", str(data), "--size", "128x96", "--strides", "8,4", "--from-onnx",
-                 str(first), "--export-size", "96x64", "--out", str(again), "--json"]) == 0
+                 str(first), "--export-size", "96x64", "--out", str(small), "--json"]) == 0
+    old, new = read_card(first), read_card(small)
     # `robot train all` trains the weights again, then exports them at the re-export's size
-    assert read_card(again).training["command"] == [*trained, "--export-size", "96x64"]
+    assert new.training["command"] == [*trained, "--export-size", "96x64"] and new.preprocess["size"] == [96, 64]
+    assert new.training["loss_history"] == old.training["loss_history"] and new.dataset == old.dataset
+    assert new.training["exported_again"]["from"] == str(first) and len(new.training["exported_again"]["sha256"]) == 64
+    # and back from the re-exported file at the trained size: the first file's outputs and scores
+    again = tmp_path / "again.onnx"
+    metrics = train(train_args(data, again, size="128x96", strides="8,4", from_onnx=small))
+    assert metrics["map50"] == pytest.approx(old.metrics["map50"], abs=1e-6)
+    frame = cv2.imread(str(next((data / "test").glob("*/rgb/000000.png"))))
+    x = preprocess(frame, (128, 96))
+    for a, b in zip(OnnxModel(first, threads=1).run(x), OnnxModel(again, threads=1).run(x), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)
+    with pytest.raises(UsageError, match="--from-onnx"):
+        train(train_args(data, tmp_path / "x.onnx", from_onnx=tmp_path / "none.onnx"))
