@@ -373,6 +373,26 @@ def load_onnx_weights(model: Any, path: str | Path, convert: Any = None) -> None
     model.eval()
 
 
+def reexport_record(path: str | Path, name: str, scored_on: str | Path) -> tuple[ModelCard, dict[str, Any]]:
+    """``--from-onnx FILE``: FILE's card (it must be a ``name`` model's) and the training record
+    its re-export writes: FILE's, without what the export measures again (parity, export size),
+    plus ``exported_again`` (the file, its SHA-256, the data the re-export is scored on)."""
+    from robot.inference import ModelError, read_card
+
+    path = Path(path)
+    try:
+        card = read_card(path)
+    except ModelError as exc:
+        raise UsageError(f"--from-onnx: {exc}") from exc
+    if card.name != name:
+        raise UsageError(f"--from-onnx {path}: its card is a {card.name!r} model's; expected a {name} model")
+    dropped = ("onnx_parity_max_abs", "onnx_parity_units", "export_size")
+    training = {k: v for k, v in card.training.items() if k not in dropped}
+    training["exported_again"] = {"from": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+                                  "scored_on": str(scored_on)}
+    return card, training
+
+
 def onnx_specs(path: str | Path) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
     """The graph's inputs and outputs as card specs (a dynamic batch axis becomes "batch")."""
     import onnxruntime as ort

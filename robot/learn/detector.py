@@ -26,7 +26,6 @@ are not taught (nor counted as misses by ``robot eval detector``).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import itertools
 import math
 import sys
@@ -515,44 +514,33 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                     "hash": meta.get("hash") or index_hash(Path(args.data)), "splits": meta.get("splits", {}),
                     "frames": {"train": len(train_set["images"]), "val": val_frames},
                     "ignored": f"boxes with a side < {MIN_SIDE_PX} px", "limit": args.limit}
-    return _export_and_score(args, model, classes, strides, export_size, training, dataset_card, val_frames)
+    return _export_and_score(args, dataset, model, classes, strides, export_size, training, dataset_card, val_frames)
 
 
 def _export_again(args: argparse.Namespace, export_size: tuple[int, int]) -> dict[str, Any]:
     """``--from-onnx FILE``: FILE's weights in a network built from its card, exported again."""
-    from robot.inference import ModelError, read_card
-    from robot.learn.common import load_onnx_weights
+    from robot.learn.common import load_onnx_weights, reexport_record
     from robot.learn.dataset import open_dataset
 
-    source = Path(args.from_onnx)
-    try:
-        card = read_card(source)
-    except ModelError as exc:
-        raise UsageError(f"--from-onnx: {exc}") from exc
-    if card.name != "detector":
-        raise UsageError(f"--from-onnx {source}: its card is a {card.name!r} model's; expected a detector")
+    card, training = reexport_record(args.from_onnx, "detector", args.data)
     strides = tuple(int(s) for s in card.preprocess.get("strides", [STRIDE]))
     classes = list(card.classes)
     model = build_detector(len(classes), export_size, strides)
-    load_onnx_weights(model, source, convert=joined_heads)
-    again = {"from": str(source), "sha256": hashlib.sha256(source.read_bytes()).hexdigest(), "scored_on": str(args.data)}
-    training = {**card.training, "exported_again": again}
-    for key in ("onnx_parity_max_abs", "onnx_parity_units", "export_size"):
-        training.pop(key, None)
+    load_onnx_weights(model, args.from_onnx, convert=joined_heads)
     dataset = open_dataset(args.data)
     if list(dataset.meta.get("obstacle_classes") or []) != classes:
         raise UsageError(f"--data {args.data}: obstacle_classes {dataset.meta.get('obstacle_classes')} differ from "
-                         f"{source}'s classes {classes}")
+                         f"{args.from_onnx}'s classes {classes}")
     # the validation figures stay those of the training's own val split
-    return _export_and_score(args, model, classes, strides, export_size, training, dict(card.dataset), 0,
+    return _export_and_score(args, dataset, model, classes, strides, export_size, training, dict(card.dataset), 0,
                              val_metrics=card.metrics.get("val"))
 
 
-def _export_and_score(args: argparse.Namespace, model: Any, classes: list[str], strides: tuple[int, ...],
+def _export_and_score(args: argparse.Namespace, dataset: Any, model: Any, classes: list[str], strides: tuple[int, ...],
                       size: tuple[int, int], training: dict[str, Any], dataset_card: dict[str, Any],
                       val_frames: int, val_metrics: dict[str, Any] | None = None) -> dict[str, Any]:
     """Export ``model``'s weights at input ``size`` to ``args.out``, score it on the val and
-    test splits of ``args.data``, and write the card."""
+    test splits of ``dataset`` (``args.data`` opened), and write the card."""
     from robot.eval.detector import score_split
     from robot.inference import ModelCard, OnnxModel
     from robot.learn.common import (
@@ -562,13 +550,12 @@ def _export_and_score(args: argparse.Namespace, model: Any, classes: list[str], 
         onnx_specs,
         require_torch,
     )
-    from robot.learn.dataset import open_dataset
     from robot.perception.detector import Detector
 
     torch = require_torch()
     exported = build_detector(len(classes), size, strides)
     exported.load_state_dict(model.state_dict())
-    first = next(iter(open_dataset(args.data).frames("test")), None) or next(iter(open_dataset(args.data).frames("train")))
+    first = next(iter(dataset.frames("test")), None) or next(iter(dataset.frames("train")))
     image = cv2.imread(str(first.rgb_path))
     if image is None:
         raise UsageError(f"{first.rgb_path}: cannot read the frame's image")

@@ -22,7 +22,6 @@ skip connections concatenated) works at half the input's resolution, and the hea
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -569,8 +568,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     )
     seed_everything(args.seed, args.threads)
     if args.from_onnx is not None:
-        model, training, trained_on = _weights_from(args.from_onnx, len(data.classes), widths)
-        training["exported_again"]["scored_on"] = str(args.data)
+        model, training, trained_on = _weights_from(args, len(data.classes), widths)
         pairs = data.splits["test"] or data.splits["train"]
         images = load_arrays(pairs[:2], data.lut, size)[0]
     else:
@@ -629,22 +627,16 @@ def _fit_from(args: argparse.Namespace, data: Any, size: tuple[int, int],
     return model, training, images
 
 
-def _weights_from(path: Path, classes: int, widths: tuple[int, ...]) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+def _weights_from(args: argparse.Namespace, classes: int,
+                  widths: tuple[int, ...]) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """``--from-onnx FILE``: FILE's weights in a U-Net of ``widths``, and FILE's training and
     dataset records."""
-    from robot.inference import ModelError, read_card
-    from robot.learn.common import load_onnx_weights
+    from robot.learn.common import load_onnx_weights, reexport_record
 
-    path = Path(path)
-    try:
-        card = read_card(path)
-    except ModelError as exc:
-        raise UsageError(f"--from-onnx: {exc}") from exc
-    if card.name != "segment" or len(card.classes) != classes:
-        raise UsageError(f"--from-onnx {path}: a {card.name!r} model of {len(card.classes)} classes; expected a segment "
-                         f"model of {classes} (the --data's)")
+    card, training = reexport_record(args.from_onnx, "segment", args.data)
+    if len(card.classes) != classes:
+        raise UsageError(f"--from-onnx {args.from_onnx}: a model of {len(card.classes)} classes; --data {args.data} "
+                         f"has {classes}")
     model = build_unet(classes, widths)
-    load_onnx_weights(model, path, convert=from_export_form)
-    training = {k: v for k, v in card.training.items() if k != "onnx_parity_max_abs"}
-    training["exported_again"] = {"from": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    load_onnx_weights(model, args.from_onnx, convert=from_export_form)
     return model, training, dict(card.dataset)
