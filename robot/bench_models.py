@@ -11,7 +11,8 @@ frame it lands on, scheduled with the per-frame stages, separately. The stages a
 jobs of the loop's compute pool, so the frame's time on ``cores`` cores is the makespan of the
 stages scheduled longest-first onto that many cores; the projection multiplies the time
 measured here by the device factor for numeric work (``PI4_FACTOR``, 10, documented in
-docs/architecture.md), an estimate, not a measurement on a Pi.
+docs/architecture.md), an estimate, not a measurement on a Pi. The models are timed in
+interleaved rounds (``ROUNDS``), so that a slow spell of the host does not fall on one stage.
 """
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from robot.bench_kernels import PI4_FACTOR
-from robot.inference import MODELS_DIR, OnnxModel, latency_ms, read_card
+from robot.inference import MODELS_DIR, OnnxModel, latency_samples, read_card
 
 #: obstacles per frame the classifier and the position MLP are costed for
 CROPS_PER_FRAME = 4
@@ -31,31 +34,65 @@ BUDGET_CORES = 3
 PER_FRAME = {"segment": 1, "detector": 1, "classifier": CROPS_PER_FRAME, "position": CROPS_PER_FRAME, "place": 1}
 #: the models that run on every frame (the rest run at a rate of their own)
 EVERY_FRAME = ("segment", "detector", "classifier", "position")
+#: rounds the model timings are interleaved in (:func:`bench_models`)
+ROUNDS = 5
 
 
-def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: int = 100) -> dict[str, Any]:
+def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: int = 100,
+                 rounds: int = ROUNDS) -> dict[str, Any]:
     """Each model in ``models_dir``: median and p99 ms at batch 1 on one thread and on
-    ``threads`` threads, and at its per-frame batch on one thread."""
+    ``threads`` threads, and at its per-frame batch on one thread.
+
+    The timings are taken in ``rounds`` rounds, each going through every model and setting in
+    turn with ``repeats / rounds`` runs; a median is the median of the rounds' medians, a p99
+    over all the runs. A slow spell of the host (this one has them) then lands on every stage
+    of a round instead of on whichever model was being timed, and the median of the rounds
+    leaves it out."""
+    if not (isinstance(rounds, int) and 1 <= rounds <= repeats):
+        raise ValueError(f"rounds must be an integer in [1, repeats={repeats}]; got {rounds!r}")
     folder = Path(models_dir) if models_dir else MODELS_DIR
-    out: dict[str, Any] = {}
+    rows: dict[str, dict[str, Any]] = {}
+    #: (model name, key in its row, session, batch)
+    timings: list[tuple[str, str, OnnxModel, int]] = []
     for path in sorted(folder.glob("*.onnx")):
         card = read_card(path)
         one = OnnxModel(path, threads=1, card=card)
-        single = latency_ms(one, repeats)
-        row: dict[str, Any] = {"median_ms": single["median"], "p99_ms": single["p99"], "threads": 1}
+        row: dict[str, Any] = {"threads": 1}
+        timings.append((path.stem, "single", one, 1))
         if threads > 1:
-            many = OnnxModel(path, threads=threads, card=card)
-            measured = latency_ms(many, repeats)
-            row[f"threads_{threads}"] = {"median_ms": measured["median"], "p99_ms": measured["p99"]}
+            timings.append((path.stem, f"threads_{threads}", OnnxModel(path, threads=threads, card=card), 1))
         batch = PER_FRAME.get(path.stem, 1)
         if card.preprocess.get("mirror_average"):
             batch *= 2  # the classifier runs each crop and its mirror image (robot.perception.classify)
             row["mirror_average"] = True
         if batch > 1:
-            row[f"batch_{batch}_median_ms"] = latency_ms(one, repeats, batch=batch)["median"]
-        row["per_frame_ms"] = row.get(f"batch_{batch}_median_ms", row["median_ms"])
+            timings.append((path.stem, f"batch_{batch}", one, batch))
+        rows[path.stem] = row
+    per_round = max(1, repeats // rounds)
+    medians: dict[tuple[str, str], list[float]] = {(name, key): [] for name, key, _, _ in timings}
+    samples: dict[tuple[str, str], list[np.ndarray]] = {(name, key): [] for name, key, _, _ in timings}
+    for r in range(rounds):
+        for name, key, model, batch in timings:
+            values = latency_samples(model, per_round, warmup=5 if r == 0 else 1, batch=batch)
+            medians[name, key].append(float(np.median(values)))
+            samples[name, key].append(values)
+    for (name, key), meds in medians.items():
+        median = round(float(np.median(meds)), 4)
+        p99 = round(float(np.percentile(np.concatenate(samples[name, key]), 99)), 4)
+        row = rows[name]
+        if key == "single":
+            row["median_ms"], row["p99_ms"] = median, p99
+        elif key.startswith("threads_"):
+            row[key] = {"median_ms": median, "p99_ms": p99}
+        else:
+            row[f"{key}_median_ms"] = median
+    out: dict[str, Any] = {}
+    for name, row in rows.items():
+        batch_key = next((k for k in row if k.startswith("batch_")), None)
+        row["per_frame_ms"] = row[batch_key] if batch_key else row["median_ms"]
         row["pi4_ms_estimate"] = round(row["per_frame_ms"] * PI4_FACTOR, 3)
-        out[path.stem] = row
+        row["rounds"] = rounds
+        out[name] = {"median_ms": row.pop("median_ms"), "p99_ms": row.pop("p99_ms"), **row}
     return out
 
 

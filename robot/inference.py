@@ -212,8 +212,8 @@ def load_model(name_or_path: str | Path, *, threads: int = 1) -> OnnxModel:
     return OnnxModel(path, threads=threads)
 
 
-def latency_ms(model: OnnxModel, repeats: int = 50, warmup: int = 5, batch: int = 1) -> dict[str, float]:
-    """Median and p99 in ms of ``repeats`` runs (after ``warmup``) on a fixed random input of
+def latency_samples(model: OnnxModel, repeats: int = 50, warmup: int = 5, batch: int = 1) -> np.ndarray:
+    """The time in ms of each of ``repeats`` runs (after ``warmup``) on a fixed random input of
     the card's shape, ``batch`` in its dynamic batch dimension."""
     import time
 
@@ -227,5 +227,10 @@ def latency_ms(model: OnnxModel, repeats: int = 50, warmup: int = 5, batch: int 
         t0 = time.perf_counter()
         model.run(*inputs)
         times.append((time.perf_counter() - t0) * 1e3)
-    values = np.asarray(times)
+    return np.asarray(times)
+
+
+def latency_ms(model: OnnxModel, repeats: int = 50, warmup: int = 5, batch: int = 1) -> dict[str, float]:
+    """Median and p99 in ms of ``repeats`` runs (after ``warmup``), as :func:`latency_samples`."""
+    values = latency_samples(model, repeats, warmup, batch)
     return {"median": round(float(np.median(values)), 4), "p99": round(float(np.percentile(values, 99)), 4)}

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import robot.bench_models
 from robot.bench_models import BUDGET_MS, bench_models, perception_budget, schedule_ms
 from robot.learn.common import count_parameters, export_onnx, finish_card, seed_everything
 
@@ -18,15 +20,20 @@ def test_longest_first_schedule_onto_cores() -> None:
     assert schedule_ms({}, 3) == 0.0
 
 
-def test_bench_models_and_budget_on_a_small_model(tmp_path: Path) -> None:
+def _tiny_position_model(folder: Path) -> Path:
     import torch
 
     seed_everything(0, threads=1)
     model = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
-    path = tmp_path / "position.onnx"
+    path = folder / "position.onnx"
     worst = export_onnx(model, (torch.randn(3, 4),), path, input_names=["box"], output_names=["floor"])
     finish_card(path, name="position", task="regress", preprocess={}, dataset={}, training={},
                 parameters=count_parameters(model), metrics={}, parity_max_abs=worst, threads=(1,))
+    return path
+
+
+def test_bench_models_and_budget_on_a_small_model(tmp_path: Path) -> None:
+    _tiny_position_model(tmp_path)
     rows = bench_models(models_dir=tmp_path, threads=2, repeats=20)
     row = rows["position"]
     assert row["median_ms"] > 0 and "threads_2" in row and "batch_4_median_ms" in row
@@ -37,6 +44,27 @@ def test_bench_models_and_budget_on_a_small_model(tmp_path: Path) -> None:
     assert budget["pi4_frame_ms_estimate"]["cores_3"] == pytest.approx(budget["frame_ms"]["cores_3"] * 10, abs=0.01)
     assert budget["within_budget_on_3_cores"] == (budget["pi4_frame_ms_estimate"]["cores_3"] <= BUDGET_MS)
     assert "place" not in budget
+
+
+def test_the_timings_are_interleaved_in_rounds_and_a_slow_spell_does_not_move_the_medians(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _tiny_position_model(tmp_path)
+    calls: list[tuple[int, int]] = []
+
+    def fake_samples(model: object, repeats: int, warmup: int = 5, batch: int = 1) -> np.ndarray:
+        calls.append((repeats, batch))
+        spell = 5.0 if len(calls) in (4, 5, 6) else 1.0  # the host slows down for the whole second round
+        return np.full(repeats, spell * batch)
+
+    monkeypatch.setattr(robot.bench_models, "latency_samples", fake_samples)
+    row = bench_models(models_dir=tmp_path, threads=2, repeats=20, rounds=5)["position"]
+    # each round times one thread, two threads and the per-frame batch in turn, 4 runs each
+    assert calls == [(4, 1), (4, 1), (4, 4)] * 5
+    assert row["median_ms"] == 1.0 and row["threads_2"]["median_ms"] == 1.0 and row["batch_4_median_ms"] == 4.0
+    assert row["p99_ms"] == 5.0 and row["threads_2"]["p99_ms"] == 5.0  # the spell stays in the tail
+    assert row["per_frame_ms"] == 4.0 and row["pi4_ms_estimate"] == 40.0 and row["rounds"] == 5
+    with pytest.raises(ValueError, match="rounds must be an integer in \\[1, repeats=20\\]; got 0"):
+        bench_models(models_dir=tmp_path, repeats=20, rounds=0)
 
 
 def test_the_place_job_is_costed_on_the_frame_it_lands_on_not_on_every_frame() -> None:
