@@ -52,12 +52,14 @@ def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: i
         raise ValueError(f"rounds must be an integer in [1, repeats={repeats}]; got {rounds!r}")
     folder = Path(models_dir) if models_dir else MODELS_DIR
     rows: dict[str, dict[str, Any]] = {}
-    #: (model name, key in its row, session, batch)
+    #: the row key of each model's per-frame figure
+    per_frame_key: dict[str, str] = {}
+    #: (model name, what is timed, session, batch)
     timings: list[tuple[str, str, OnnxModel, int]] = []
     for path in sorted(folder.glob("*.onnx")):
         card = read_card(path)
         one = OnnxModel(path, threads=1, card=card)
-        row: dict[str, Any] = {"threads": 1}
+        row: dict[str, Any] = {"median_ms": None, "p99_ms": None, "threads": 1}
         timings.append((path.stem, "single", one, 1))
         if threads > 1:
             timings.append((path.stem, f"threads_{threads}", OnnxModel(path, threads=threads, card=card), 1))
@@ -65,8 +67,10 @@ def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: i
         if card.preprocess.get("mirror_average"):
             batch *= 2  # the classifier runs each crop and its mirror image (robot.perception.classify)
             row["mirror_average"] = True
+        per_frame_key[path.stem] = "median_ms"
         if batch > 1:
             timings.append((path.stem, f"batch_{batch}", one, batch))
+            per_frame_key[path.stem] = f"batch_{batch}_median_ms"
         rows[path.stem] = row
     per_round = max(1, repeats // rounds)
     medians: dict[tuple[str, str], list[float]] = {(name, key): [] for name, key, _, _ in timings}
@@ -86,14 +90,11 @@ def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: i
             row[key] = {"median_ms": median, "p99_ms": p99}
         else:
             row[f"{key}_median_ms"] = median
-    out: dict[str, Any] = {}
     for name, row in rows.items():
-        batch_key = next((k for k in row if k.startswith("batch_")), None)
-        row["per_frame_ms"] = row[batch_key] if batch_key else row["median_ms"]
+        row["per_frame_ms"] = row[per_frame_key[name]]
         row["pi4_ms_estimate"] = round(row["per_frame_ms"] * PI4_FACTOR, 3)
         row["rounds"] = rounds
-        out[name] = {"median_ms": row.pop("median_ms"), "p99_ms": row.pop("p99_ms"), **row}
-    return out
+    return rows
 
 
 def schedule_ms(stages: dict[str, float], cores: int) -> float:
