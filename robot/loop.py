@@ -291,6 +291,8 @@ class Runtime:
         self._worker_free_at = [0.0] * workers
         #: fault injection: per-task multiplier of every charge ("slow compute")
         self.slowdown: dict[str, float] = {}
+        #: tasks whose compute jobs the cost model lacks (charged their measured time)
+        self._unmodelled: set[str] = set()
         #: wall seconds spent in compute jobs and charged loop work, per task (for bench)
         self.measured: dict[str, dict[str, list[float]]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -363,7 +365,7 @@ class Runtime:
         submitted = loop.time()
         slow = self.device.numeric * self.slowdown.get(task, 1.0)
         done: float | None = None
-        if self.charge == "model":
+        if self.charge == "model" and self._modelled_job(task):
             # reserve the virtual worker now, so the outcome does not depend on thread timing
             done = self._reserve_worker(submitted, self.costs.cost(task).sample_ms("compute", self.rng) * 1e-3 * slow)
         clock.jobs_in_flight += 1
@@ -376,6 +378,19 @@ class Runtime:
             done = self._reserve_worker(submitted, wall[0] * slow)
         await sleep_until(done)
         return result
+
+    def _modelled_job(self, task: str) -> bool:
+        """Whether the cost model has ``task``'s compute jobs. One it lacks (a task that was off
+        when ``robot bench tasks`` measured, such as ``place``) is charged its measured time,
+        not nothing: a job the model does not know still occupies a worker for as long as it
+        takes. Said once per task, since that part of the run does not reproduce from its seed."""
+        if task in self.costs.tasks:
+            return True
+        if task not in self._unmodelled:
+            self._unmodelled.add(task)
+            log.warning("%s has no compute cost for task %r: its jobs are charged their measured time "
+                        "(run `robot bench tasks --write` with the task on to model it)", self.costs.source, task)
+        return False
 
     def _reserve_worker(self, submitted: float, cost_s: float) -> float:
         """Book the earliest-free virtual pool thread for ``cost_s``; return the finish time."""

@@ -141,6 +141,28 @@ def test_measured_charge_uses_the_wall_time_of_the_job():
     assert 0.029 <= took[0] <= 0.2
 
 
+def test_a_job_the_cost_model_lacks_is_charged_its_measured_time_not_nothing(caplog):
+    runtime = Runtime(costs=CostModel({"path": TaskCost(compute_ms=4.0)}, source="costs.toml"))
+    took: dict[str, list[float]] = {}
+
+    async def step(tick):
+        for name in ("path", "place", "place"):
+            t0 = runtime.now()
+            await runtime.compute(name, time.sleep, 0.03)
+            took.setdefault(name, []).append(runtime.now() - t0)
+
+    async def main():
+        await ControlLoop(runtime, [PeriodicTask("jobs", 1.0, step)]).run(0.5)
+
+    with caplog.at_level("WARNING", logger="robot.loop"):
+        run_virtual(main)
+    assert took["path"] == [pytest.approx(0.004)]  # modelled: the wall time of the job does not count
+    assert len(took["place"]) == 2 and all(0.029 <= t <= 0.2 for t in took["place"])
+    said = [r.getMessage() for r in caplog.records if "no compute cost" in r.getMessage()]
+    assert said == ["costs.toml has no compute cost for task 'place': its jobs are charged their measured time "
+                    "(run `robot bench tasks --write` with the task on to model it)"]
+
+
 def test_virtual_pool_queues_jobs_beyond_its_workers():
     costs = CostModel({"a": TaskCost(compute_ms=10.0), "b": TaskCost(compute_ms=10.0), "c": TaskCost(compute_ms=10.0)})
     runtime = Runtime(costs=costs, workers=2)
