@@ -171,6 +171,12 @@ class Firmware:
             self.tasks.append(PeriodicTask("place", 1.0 / lp.place_hz, self._place_step, phase_s=0.013))
         self.loop = ControlLoop(runtime, self.tasks, on_start=[self.camera.start], on_exit=[self.stop_motors])
 
+    def warm_up_models(self) -> float:
+        """Warm every onnxruntime session the firmware runs (the U-Net, the place classifier),
+        so the first frames of the first drive are not the slow ones; returns the seconds."""
+        models = [net.model for net in (self.segmenter, self.place) if net is not None]
+        return sum(model.warm_up() for model in models)
+
     # -- tasks --------------------------------------------------------------------------------
     async def _camera_step(self, tick: Tick) -> None:
         frame = self.camera.latest()

@@ -678,6 +678,9 @@ async def _serve(options: RunOptions) -> int:
         log.info("kernels warm in %.1f s", seconds)
         runtime = Runtime(workers=cfg.loop.workers)
         fw = Firmware(cfg, camera=drivers.camera, sonar=drivers.sonar, motors=drivers.motors, runtime=runtime)
+        notifier.status("warming the models")
+        seconds = await loop.run_in_executor(None, fw.warm_up_models)
+        log.info("models warm in %.2f s", seconds)
         service = Service(
             cfg,
             fw,

@@ -79,6 +79,44 @@ def test_model_runs_any_batch_and_rejects_wrong_inputs(tiny: Path) -> None:
         model.run(np.zeros((1, 3, 32, 32)))
 
 
+class CountingSession:
+    """An onnxruntime session that counts its runs and the shapes it was given."""
+
+    def __init__(self, session: object) -> None:
+        self.session = session
+        self.shapes: list[dict[str, tuple[int, ...]]] = []
+
+    def run(self, outputs: object, feeds: dict[str, np.ndarray]) -> object:
+        self.shapes.append({name: array.shape for name, array in feeds.items()})
+        return self.session.run(outputs, feeds)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.session, name)
+
+
+def test_warm_up_runs_the_session_on_the_cards_shapes(tiny: Path) -> None:
+    model = OnnxModel(tiny, threads=1)
+    model.session = counting = CountingSession(model.session)  # type: ignore[assignment]
+    assert model.warm_up() > 0
+    assert counting.shapes == [{"image": (1, 3, 32, 32)}] * 3
+    model.warm_up(runs=2)
+    assert len(counting.shapes) == 5
+
+
+def test_the_firmware_warms_each_session_it_runs() -> None:
+    import io
+
+    from robot.sim import SimOptions, run_sim
+
+    run = run_sim(SimOptions(world="office", duration_s=0.3, seed=1, progress=False, plots=False), stream=io.StringIO())
+    fw = run.firmware
+    assert fw.segmenter is not None and fw.place is None  # the defaults: the U-Net, no place model
+    fw.segmenter.model.session = counting = CountingSession(fw.segmenter.model.session)  # type: ignore[assignment]
+    assert fw.warm_up_models() > 0
+    spec = fw.segmenter.model.input
+    assert counting.shapes == [{spec.name: (1, *spec.shape[1:])}] * 3
+
+
 def test_missing_corrupt_or_mismatched_models_stop_with_the_file_and_shapes(tiny: Path, tmp_path: Path) -> None:
     with pytest.raises(ModelError, match="model file not found"):
         OnnxModel(tmp_path / "none.onnx")

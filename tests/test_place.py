@@ -21,6 +21,7 @@ from robot.errors import UsageError
 from robot.inference import ModelError, OnnxModel, read_card
 from robot.perception.place import PlaceEstimate, RoomFilter
 from robot.state import Frame
+from tests.test_inference import CountingSession
 
 PLACES = ("corridor", "office")
 OBSTACLES = ("box", "bin")
@@ -470,6 +471,11 @@ def test_the_firmware_runs_the_room_classifier_at_its_rate_and_reports_the_room(
     assert all(e.place == classes[int(np.argmax(e.probabilities))] for _, e in estimates)
     assert run.firmware.board.place is estimates[-1][1]
     assert run.firmware.loop.tasks["place"].stats.overruns == 0
+    # the service warms the place session with the rest before it is ready
+    place = run.firmware.place.model
+    place.session = counting = CountingSession(place.session)  # type: ignore[assignment]
+    assert run.firmware.warm_up_models() > 0
+    assert counting.shapes == [{place.input.name: (1, *place.input.shape[1:])}] * 3
 
     missing = tmp_path / "missing.toml"
     missing.write_text(f'[models]\ndir = "{tmp_path / "nowhere"}"\nplace = "on"\npath_follower = "colour"\n'

@@ -519,6 +519,7 @@ def test_watchdog_pings_come_from_the_loop_and_stop_when_it_freezes(tmp_path: Pa
         listener.close()
     kinds = [m.split(b"\n")[0] for _, m in received]
     assert kinds[0] == b"STATUS=warming the Numba kernels" and b"READY=1" in kinds
+    assert kinds.index(b"STATUS=warming the models") < kinds.index(b"READY=1")
     pings = [t for t, m in received if m == b"WATCHDOG=1"]
     before = [t for t in pings if t < frozen_at]
     gaps = [b - a for a, b in zip(before, before[1:], strict=False)]
