@@ -125,10 +125,13 @@ def bench_kernels(
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """The result of :func:`bench_kernels` as an aligned text table (one row per entry)."""
+    """The kernels of :func:`bench_kernels` as an aligned text table (one row per kernel entry;
+    the whole-stage rows ``robot bench`` adds, ``detect_WxH``, are printed apart)."""
     head = f"{'kernel':<38} {'size':>8} {'thr':>3} {'median ms':>10} {'p99 ms':>9} {'ref ms':>9} {'speedup':>8} {'Pi4 ms (est.)':>14}"
     lines = [head, "-" * len(head)]
     for entry in result["kernels"].values():
+        if "kernel" not in entry:
+            continue
         lines.append(
             f"{entry['kernel']:<38} {entry['size']:>8} {entry['threads']:>3} {entry['median_ms']:>10.4f} "
             f"{entry['p99_ms']:>9.4f} {entry['reference_ms']:>9.3f} {entry['speedup']:>7.1f}x "

@@ -95,3 +95,17 @@ def test_a_mirror_averaging_classifier_is_costed_for_twice_the_crops(tmp_path: P
     row = bench_models(models_dir=tmp_path, threads=1, repeats=10)["classifier"]
     assert row["mirror_average"] is True and "batch_8_median_ms" in row and "batch_4_median_ms" not in row
     assert row["per_frame_ms"] == row["batch_8_median_ms"]
+
+
+def test_robot_bench_prints_the_kernels_each_model_the_frame_and_the_whole_detection_stage(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from robot.cli import main
+    from robot.inference import MODELS_DIR
+
+    assert main(["bench", "--repeats", "3"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("kernel ") and "block_dct" in out and "Pi 4 column: estimate" in out
+    for path in sorted(MODELS_DIR.glob("*.onnx")):
+        assert f"model {path.stem:<10} median " in out
+    assert "per-frame perception: " in out and "budget 33 ms" in out
+    assert "detect_320x240 (whole stage, 1 thread): median " in out and "detect_640x480 (whole stage" in out
