@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--data", type=Path, default=None, help="models: the dataset (its test split is scored)")
     ev.add_argument("--model", type=Path, default=None, help="models: the ONNX file (default models/STAGE.onnx)")
 
-    bench = sub.add_parser("bench", help="measure the kernels and the detection stage on this machine")
+    bench = sub.add_parser("bench", help="measure the kernels, the detection stage, each model and the per-frame perception on this machine")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--repeats", type=int, default=200, help="timed calls per entry (default 200)")
     bench.add_argument("--config", type=Path, action="append", default=None, help="config TOML ([models] dir and threads)")
