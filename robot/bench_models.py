@@ -73,16 +73,14 @@ def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: i
             per_frame_key[path.stem] = f"batch_{batch}_median_ms"
         rows[path.stem] = row
     per_round = max(1, repeats // rounds)
-    medians: dict[tuple[str, str], list[float]] = {(name, key): [] for name, key, _, _ in timings}
+    #: each timing's runs, one array per round
     samples: dict[tuple[str, str], list[np.ndarray]] = {(name, key): [] for name, key, _, _ in timings}
     for r in range(rounds):
         for name, key, model, batch in timings:
-            values = latency_samples(model, per_round, warmup=5 if r == 0 else 1, batch=batch)
-            medians[name, key].append(float(np.median(values)))
-            samples[name, key].append(values)
-    for (name, key), meds in medians.items():
-        median = round(float(np.median(meds)), 4)
-        p99 = round(float(np.percentile(np.concatenate(samples[name, key]), 99)), 4)
+            samples[name, key].append(latency_samples(model, per_round, warmup=5 if r == 0 else 1, batch=batch))
+    for (name, key), runs in samples.items():
+        median = round(float(np.median([np.median(values) for values in runs])), 4)
+        p99 = round(float(np.percentile(np.concatenate(runs), 99)), 4)
         row = rows[name]
         if key == "single":
             row["median_ms"], row["p99_ms"] = median, p99
