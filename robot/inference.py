@@ -184,18 +184,11 @@ class OnnxModel:
         return self.card.inputs[0]
 
     def warm_up(self, runs: int = WARM_UP_RUNS) -> float:
-        """Run ``runs`` times on zeros of the card's input shapes (batch 1) and return the
-        seconds it took. onnxruntime's first runs of a session allocate its buffers: here the
-        first U-Net run takes about twice as long as the third and later ones, the second 1.3
-        times."""
-        import time
-
-        inputs = [np.zeros(tuple(1 if isinstance(d, str) else d for d in spec.shape), spec.dtype)
-                  for spec in self.card.inputs]
-        t0 = time.perf_counter()
-        for _ in range(runs):
-            self.run(*inputs)
-        return time.perf_counter() - t0
+        """Run ``runs`` times on an input of the card's shapes (batch 1, :func:`latency_samples`)
+        and return the seconds the runs took. onnxruntime's first runs of a session allocate its
+        buffers: here the first U-Net run takes about twice as long as the third and later ones,
+        the second 1.3 times."""
+        return float(latency_samples(self, runs, warmup=0).sum()) / 1e3
 
     def run(self, *inputs: np.ndarray) -> list[np.ndarray]:
         """Run on arrays shaped as the card's inputs (the batch dimension may vary)."""
