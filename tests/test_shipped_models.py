@@ -54,12 +54,6 @@ def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> 
 
         assert shipped["progressive"] == default_progressive(parse_size(shipped["size"]), shipped["epochs"])
         differ.pop("progressive", None)
-        # --export-size not given means the shipped 240x176 for the default 256x192
-        from robot.learn.detector import default_export_size
-
-        if shipped["export_size"] is not None:
-            assert parse_size(shipped["export_size"]) == default_export_size(parse_size(shipped["size"]))
-            differ.pop("export_size", None)
     assert differ == {}
 
 
@@ -67,12 +61,12 @@ def test_shipped_detector_finds_the_obstacles_of_unseen_worlds(test_worlds: Path
     from robot.eval.detector import evaluate
 
     card = read_card(MODELS_DIR / "detector.onnx")
-    # the shipped recipe: trained at 256x192 with the stride-4 branch, exported at 240x176 (660 + 2640 cells)
+    # the shipped recipe: trained and exported at 240x176 with the stride-4 branch (660 + 2640 cells)
     assert card.preprocess["size"] == [240, 176] and card.preprocess["strides"] == [8, 4]
-    assert card.outputs[0].shape == ("batch", 3300, 4) and card.training["input_sizes"][-1] == "256x192"
+    assert card.outputs[0].shape == ("batch", 3300, 4) and card.training["input_sizes"][-1] == "240x176"
     result = evaluate(argparse.Namespace(data=test_worlds, model=None))
     assert result["frames"] == 48 and result["objects"] >= 40
-    assert result["map50"] >= 0.8  # 0.904 on the 4800 test frames
+    assert result["map50"] >= 0.8  # 0.906 on the 4800 test frames
     assert result["recall"] >= 0.85
 
 

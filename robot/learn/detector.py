@@ -47,16 +47,12 @@ STRIDE = 8
 #: ``robot train detector``'s defaults: the shipped model's recipe (models/detector.json,
 #: ``training.command``), so a retraining on one's own data starts from what was measured
 DEFAULT_EPOCHS = 5
-DEFAULT_SIZE = "256x192"
+DEFAULT_SIZE = "240x176"
 DEFAULT_STRIDES = "8,4"
 #: ``--progressive`` when not given, (input size, epochs): the first epoch at 192x144, if that
 #: is smaller than ``--size`` and leaves epochs at ``--size``; ``--progressive none`` trains
 #: every epoch at ``--size``
 DEFAULT_PROGRESSIVE: tuple[tuple[int, int], int] = ((192, 144), 1)
-#: ``--export-size`` when not given, (``--size``, export size): the shipped model trains at
-#: 256x192 and is exported at 240x176 (0.85 of the time, mAP@0.5 0.904 against 0.912 on the
-#: held-out worlds: docs/models.md); any other ``--size`` is exported as trained
-DEFAULT_EXPORT: tuple[tuple[int, int], tuple[int, int]] = ((256, 192), (240, 176))
 #: ``--strides``: the head's scales, the stride-8 one always; 4 adds the small-box branch
 STRIDE_CHOICES: tuple[tuple[int, ...], ...] = ((8,), (8, 4))
 #: with the stride-4 branch, a box whose longer side is under this (input pixels) is taught
@@ -69,12 +65,6 @@ CENTRE_RADIUS = 1.5
 
 
 # -- data ---------------------------------------------------------------------------------------
-
-
-def default_export_size(size: tuple[int, int]) -> tuple[int, int]:
-    """The input the network trained at ``size`` is exported at when ``--export-size`` is not given."""
-    trained, exported = DEFAULT_EXPORT
-    return exported if tuple(size) == trained else tuple(size)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -364,8 +354,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"network input WxH, multiples of 16 (default {DEFAULT_SIZE})")
     parser.add_argument("--export-size", default=None, metavar="WxH",
                         help="export the trained network at this input (multiples of 16; the network is fully "
-                             f"convolutional; default {DEFAULT_EXPORT[1][0]}x{DEFAULT_EXPORT[1][1]} for --size "
-                             f"{DEFAULT_EXPORT[0][0]}x{DEFAULT_EXPORT[0][1]}, the shipped model, else --size)")
+                             "convolutional; default --size)")
     parser.add_argument("--from-onnx", type=Path, default=None, metavar="FILE",
                         help="do not train: export again the weights of FILE (a model this command wrote; its card "
                              "gives the training record) in the current graph and at --export-size, and score it")
@@ -437,7 +426,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         if value < 1:
             raise UsageError(f"{flag} must be at least 1; got {value}")
     size = parse_size(args.size)
-    export_size = parse_size(args.export_size) if args.export_size else default_export_size(size)
+    export_size = parse_size(args.export_size) if args.export_size else size
     plan = parse_progressive(args.progressive, size, args.epochs)
     strides = parse_strides(args.strides)
     from robot.learn.dataset import index_hash, open_dataset
