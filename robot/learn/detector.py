@@ -1,7 +1,7 @@
 """``robot train detector``: a compact one-stage obstacle detector for the Pi.
 
 In the spirit of paper 002's GhostNet-YOLOv5s, scaled down to the Pi 4's budget: the input
-is the camera frame resized to 192 x 144 by default (``--size``; RGB, [0, 1]); a GhostNet backbone (a stride-2 stem,
+is the camera frame resized to ``--size`` (240 x 176 by default, the shipped model's; RGB, [0, 1]); a GhostNet backbone (a stride-2 stem,
 five Ghost bottlenecks with depthwise stride-2 convolutions and squeeze-excitation) reaches
 stride 16, a global-context term is added there, and a one-step FPN brings it back to
 stride 8, where one anchor-free head (FCOS-style) predicts per cell the class logits, the
