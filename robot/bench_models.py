@@ -20,10 +20,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from robot.bench_kernels import PI4_FACTOR
-from robot.inference import MODELS_DIR, OnnxModel, latency_samples, read_card
+from robot.inference import MODELS_DIR, OnnxModel, latency_rounds, read_card
 
 #: obstacles per frame the classifier and the position MLP are costed for
 CROPS_PER_FRAME = 4
@@ -72,15 +70,10 @@ def bench_models(*, models_dir: Path | None = None, threads: int = 1, repeats: i
             timings.append((path.stem, f"batch_{batch}", one, batch))
             per_frame_key[path.stem] = f"batch_{batch}_median_ms"
         rows[path.stem] = row
-    per_round = max(1, repeats // rounds)
-    #: each timing's runs, one array per round
-    samples: dict[tuple[str, str], list[np.ndarray]] = {(name, key): [] for name, key, _, _ in timings}
-    for r in range(rounds):
-        for name, key, model, batch in timings:
-            samples[name, key].append(latency_samples(model, per_round, warmup=5 if r == 0 else 1, batch=batch))
-    for (name, key), runs in samples.items():
-        median = round(float(np.median([np.median(values) for values in runs])), 4)
-        p99 = round(float(np.percentile(np.concatenate(runs), 99)), 4)
+    measured = latency_rounds({(name, key): (model, batch) for name, key, model, batch in timings},
+                              rounds=rounds, per_round=max(1, repeats // rounds))
+    for (name, key), figures in measured.items():
+        median, p99 = figures["median"], figures["p99"]
         row = rows[name]
         if key == "single":
             row["median_ms"], row["p99_ms"] = median, p99

@@ -241,7 +241,23 @@ def latency_samples(model: OnnxModel, repeats: int = 50, warmup: int = 5, batch:
     return np.asarray(times)
 
 
-def latency_ms(model: OnnxModel, repeats: int = 50, warmup: int = 5, batch: int = 1) -> dict[str, float]:
-    """Median and p99 in ms of ``repeats`` runs (after ``warmup``), as :func:`latency_samples`."""
-    values = latency_samples(model, repeats, warmup, batch)
-    return {"median": round(float(np.median(values)), 4), "p99": round(float(np.percentile(values, 99)), 4)}
+def latency_rounds(timings: dict[Any, tuple[OnnxModel, int]], *, rounds: int, per_round: int,
+                   pause_s: float = 0.0) -> dict[Any, dict[str, float]]:
+    """Median and p99 in ms of each of ``timings`` (key -> (model, batch)), timed in ``rounds``
+    rounds that each go through every timing in turn with ``per_round`` runs (after a warm-up
+    of 5 runs in the first round, 1 in the others), ``pause_s`` apart. The median is the median
+    of the rounds' medians, the p99 over all runs: a slow spell of the host falls on one round
+    of every timing instead of on one timing."""
+    import time
+
+    if not (isinstance(rounds, int) and rounds >= 1 and isinstance(per_round, int) and per_round >= 1):
+        raise ValueError(f"rounds and per_round must be integers >= 1; got {rounds!r} and {per_round!r}")
+    samples: dict[Any, list[np.ndarray]] = {key: [] for key in timings}
+    for r in range(rounds):
+        if r and pause_s > 0:
+            time.sleep(pause_s)
+        for key, (model, batch) in timings.items():
+            samples[key].append(latency_samples(model, per_round, warmup=5 if r == 0 else 1, batch=batch))
+    return {key: {"median": round(float(np.median([np.median(v) for v in runs])), 4),
+                  "p99": round(float(np.percentile(np.concatenate(runs), 99)), 4)}
+            for key, runs in samples.items()}

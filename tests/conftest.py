@@ -53,3 +53,12 @@ def mock_pwm_factory() -> Iterator[MockFactory]:
     tests, for the motor drivers. gpiozero keeps a pin PWM-capable or not for its life, so the
     sonar's ``MockTriggerPin`` needs the plain factory."""
     yield from _fresh_factory(MockFactory(pin_class=MockPWMPin))
+
+
+@pytest.fixture(autouse=True)
+def _no_pause_between_latency_rounds(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A model card's latency rounds are spread out in time (``LATENCY_PAUSE_S``) to measure a
+    real model on a noisy host; the tests' tiny trainings time nothing, so they do not wait."""
+    import robot.learn.common
+
+    monkeypatch.setattr(robot.learn.common, "LATENCY_PAUSE_S", 0.0)

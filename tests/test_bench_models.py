@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import robot.bench_models
+import robot.inference
 from robot.bench_models import BUDGET_MS, bench_models, perception_budget, schedule_ms
 from robot.learn.common import count_parameters, export_onnx, finish_card, seed_everything
 
@@ -56,7 +57,7 @@ def test_the_timings_are_interleaved_in_rounds_and_a_slow_spell_does_not_move_th
         spell = 5.0 if len(calls) in (4, 5, 6) else 1.0  # the host slows down for the whole second round
         return np.full(repeats, spell * batch)
 
-    monkeypatch.setattr(robot.bench_models, "latency_samples", fake_samples)
+    monkeypatch.setattr(robot.inference, "latency_samples", fake_samples)
     row = bench_models(models_dir=tmp_path, threads=2, repeats=20, rounds=5)["position"]
     # each round times one thread, two threads and the per-frame batch in turn, 4 runs each
     assert calls == [(4, 1), (4, 1), (4, 4)] * 5

@@ -41,6 +41,33 @@ def test_export_writes_a_card_with_the_graph_shapes_parity_and_latency(tiny: Pat
     assert card.parameters == 3 * 8 * 9 + 8 + 8 * 4 + 4
     lat = card.latency_ms["threads_1"]
     assert lat["median"] > 0 and lat["pi4_estimate_median"] == pytest.approx(lat["median"] * 10, rel=1e-3)
+    assert (card.latency_ms["rounds"], card.latency_ms["runs_per_round"]) == (5, 10)
+
+
+def test_latency_rounds_take_turns_pause_between_rounds_and_keep_a_slow_round_out_of_the_median(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """How a card's latency is taken: every timing once per round, rounds ``pause_s`` apart, the
+    median of the rounds' medians (a slow spell in one round leaves it) and the p99 of all runs."""
+    import robot.inference
+    from robot.inference import latency_rounds
+
+    calls: list[tuple[str, int, int]] = []
+    sleeps: list[float] = []
+
+    def fake_samples(model: str, repeats: int, warmup: int = 5, batch: int = 1) -> np.ndarray:
+        calls.append((model, warmup, batch))
+        spell = 5.0 if len(calls) in (5, 6) else 1.0  # the third round is slow
+        return np.full(repeats, spell * batch)
+
+    monkeypatch.setattr(robot.inference, "latency_samples", fake_samples)
+    monkeypatch.setattr("time.sleep", sleeps.append)
+    got = latency_rounds({1: ("one", 1), 3: ("three", 2)}, rounds=5, per_round=10, pause_s=0.5)
+    assert calls == [("one", 5, 1), ("three", 5, 2)] + [("one", 1, 1), ("three", 1, 2)] * 4
+    assert sleeps == [0.5] * 4
+    assert got == {1: {"median": 1.0, "p99": 5.0}, 3: {"median": 2.0, "p99": 10.0}}
+    with pytest.raises(ValueError, match="rounds and per_round must be integers >= 1; got 0 and 10"):
+        latency_rounds({}, rounds=0, per_round=10)
 
 
 def test_export_refuses_outputs_that_differ_and_compares_pixel_outputs_in_their_units(

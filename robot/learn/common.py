@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from robot.errors import UsageError
-from robot.inference import ModelCard, OnnxModel, TensorSpec, latency_ms, write_card
+from robot.inference import ModelCard, OnnxModel, TensorSpec, latency_rounds, write_card
 from robot.loop import DEVICE_PRESETS
 
 #: largest difference allowed between PyTorch's and onnxruntime's outputs on the same input
@@ -407,6 +407,12 @@ def onnx_specs(path: str | Path) -> tuple[tuple[TensorSpec, ...], tuple[TensorSp
     return tuple(spec(n) for n in session.get_inputs()), tuple(spec(n) for n in session.get_outputs())
 
 
+#: how a card's latency is measured (:func:`finish_card`)
+LATENCY_ROUNDS = 5
+LATENCY_RUNS_PER_ROUND = 10
+LATENCY_PAUSE_S = 0.5
+
+
 def finish_card(
     path: str | Path,
     *,
@@ -422,13 +428,23 @@ def finish_card(
     threads: tuple[int, ...] = (1, 3),
 ) -> ModelCard:
     """Measure the exported model's latency here (1 and 3 threads), project it to the Pi 4
-    (x ``PI4_NUMERIC_FACTOR``), and write the card beside the model."""
+    (x ``PI4_NUMERIC_FACTOR``), and write the card beside the model.
+
+    The latency is taken in :data:`LATENCY_ROUNDS` rounds of :data:`LATENCY_RUNS_PER_ROUND`
+    runs, interleaving the thread counts, :data:`LATENCY_PAUSE_S` apart, after the garbage
+    collector has run (:func:`robot.inference.latency_rounds`): measured once, straight after
+    a training freed gigabytes, the detector's median was twice what it was a minute later."""
+    import gc
+
     inputs, outputs = onnx_specs(path)
     card = ModelCard(name=name, task=task, inputs=inputs, outputs=outputs, preprocess=preprocess, classes=tuple(classes))
-    latency: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR}
-    for n in threads:
-        measured = latency_ms(OnnxModel(path, threads=n, card=card))
-        latency[f"threads_{n}"] = {**measured, "pi4_estimate_median": round(measured["median"] * PI4_NUMERIC_FACTOR, 3)}
+    latency: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR,
+                               "rounds": LATENCY_ROUNDS, "runs_per_round": LATENCY_RUNS_PER_ROUND}
+    gc.collect()
+    measured = latency_rounds({n: (OnnxModel(path, threads=n, card=card), 1) for n in threads},
+                              rounds=LATENCY_ROUNDS, per_round=LATENCY_RUNS_PER_ROUND, pause_s=LATENCY_PAUSE_S)
+    for n, figures in measured.items():
+        latency[f"threads_{n}"] = {**figures, "pi4_estimate_median": round(figures["median"] * PI4_NUMERIC_FACTOR, 3)}
     card = ModelCard(
         name=name,
         task=task,
