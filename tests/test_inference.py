@@ -11,6 +11,7 @@ import pytest
 from robot.errors import UsageError
 from robot.inference import ModelError, OnnxModel, read_card
 from robot.learn.common import count_parameters, export_onnx, finish_card, seed_everything
+from tests.session_double import CountingSession
 
 
 @pytest.fixture(scope="module")
@@ -104,21 +105,6 @@ def test_model_runs_any_batch_and_rejects_wrong_inputs(tiny: Path) -> None:
         model.run(np.zeros((1, 3, 31, 32), np.float32))
     with pytest.raises(ValueError, match="must be a float32 array; got float64"):
         model.run(np.zeros((1, 3, 32, 32)))
-
-
-class CountingSession:
-    """An onnxruntime session that counts its runs and the shapes it was given."""
-
-    def __init__(self, session: object) -> None:
-        self.session = session
-        self.shapes: list[dict[str, tuple[int, ...]]] = []
-
-    def run(self, outputs: object, feeds: dict[str, np.ndarray]) -> object:
-        self.shapes.append({name: array.shape for name, array in feeds.items()})
-        return self.session.run(outputs, feeds)
-
-    def __getattr__(self, name: str) -> object:
-        return getattr(self.session, name)
 
 
 def test_warm_up_runs_the_session_on_the_cards_shapes(tiny: Path) -> None:

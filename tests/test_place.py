@@ -21,7 +21,7 @@ from robot.errors import UsageError
 from robot.inference import ModelError, OnnxModel, read_card
 from robot.perception.place import PlaceEstimate, RoomFilter
 from robot.state import Frame
-from tests.test_inference import CountingSession
+from tests.session_double import CountingSession
 
 PLACES = ("corridor", "office")
 OBSTACLES = ("box", "bin")
