@@ -6,7 +6,10 @@ Each model lives in ``robot.learn.<MODEL>`` with ``add_arguments(parser)`` (its 
 
 The card records the command that trained the model (``training.command``: the ``robot train``
 arguments without ``--out`` and ``--json``), so ``robot train all`` can run each committed
-model's own command again, with its own dataset and flags, into ``--models-dir``.
+model's own command again, with its own dataset and flags, into ``--models-dir``. For a
+rendered dataset it also records the ``robot dataset`` arguments that render that dataset
+again (``dataset.command``): ``robot train all --render`` renders a dataset that is not there,
+and every dataset is checked against the hash in the card before anything is trained.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import argparse
 import importlib
 import json
 import shlex
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 #: the models, in the order ``robot train all`` trains them
@@ -44,6 +47,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                        help="the folder of the committed models and their cards (default: the shipped models/)")
     every.add_argument("--models-dir", type=Path, default=None,
                        help="where to write the regenerated models (default: over the committed ones)")
+    every.add_argument("--data-root", type=Path, default=None,
+                       help="look for each card's dataset in this folder, by its folder name (default: the path the card records)")
+    every.add_argument("--render", action="store_true",
+                       help="render a dataset that is not there with the `robot dataset` command its card records")
+    every.add_argument("--any-data", action="store_true",
+                       help="train on a dataset whose hash is not the card's (default: refuse it)")
     every.add_argument("--dry-run", action="store_true", help="print the commands, train nothing")
     every.add_argument("--json", action="store_true", help="print every model's metrics as JSON")
     every.set_defaults(func=run_all)
@@ -90,8 +99,29 @@ def _train(args: argparse.Namespace) -> dict:  # type: ignore[type-arg]
                 dest = flag[2:].replace("-", "_")
                 if hasattr(args, dest):
                     command = with_flag(command, flag, getattr(args, dest))
-        write_card(args.out, replace(card, training={**card.training, "command": command}))
+        dataset = card.dataset
+        render = _render_command(Path(args.data))
+        if render is not None:
+            dataset = {**dataset, "command": render}
+        write_card(args.out, replace(card, dataset=dataset, training={**card.training, "command": command}))
     return metrics
+
+
+def _render_command(data: Path) -> list[str] | None:
+    """The ``robot dataset`` arguments that render ``data`` again, if it is a rendered dataset."""
+    from robot.learn.dataset import open_dataset, render_command
+
+    return render_command(open_dataset(data).meta) if (data / "dataset.json").is_file() else None
+
+
+def flag_value(command: list[str], flag: str) -> str | None:
+    """The value of ``flag`` in ``command`` (``--flag V`` or ``--flag=V``), None if absent."""
+    for i, arg in enumerate(command):
+        if arg == flag and i + 1 < len(command):
+            return command[i + 1]
+        if arg.startswith(flag + "="):
+            return arg[len(flag) + 1 :]
+    return None
 
 
 def _check_stdout_is_not(path: Path, what: str) -> None:
@@ -144,17 +174,107 @@ def committed_commands(cards: Path) -> list[tuple[str, list[str]]]:
     return found
 
 
+def rerooted(command: list[str], root: Path) -> list[str]:
+    """``command`` with its ``--data`` value moved into ``root``, by its folder or file name, in place."""
+    out = list(command)
+    for i, arg in enumerate(out):
+        if arg == "--data" and i + 1 < len(out):
+            out[i + 1] = str(root / Path(out[i + 1]).name)
+        elif arg.startswith("--data="):
+            out[i] = "--data=" + str(root / Path(arg[len("--data="):]).name)
+    return out
+
+
+@dataclass(frozen=True)
+class DataNeed:
+    """A dataset ``robot train all`` needs: where, which (the card's hash), how to render it."""
+
+    path: Path
+    card: Path
+    expected_hash: str | None
+    render: list[str] | None
+
+
+def data_needs(cards: Path, plan: list[tuple[str, list[str]]]) -> list[DataNeed]:
+    """One :class:`DataNeed` per dataset the ``plan``'s commands name (two models on one
+    dataset need it once), from the cards in ``cards``."""
+    from robot.inference import read_card
+
+    needs: dict[Path, DataNeed] = {}
+    for model, argv in plan:
+        data = flag_value(argv, "--data")
+        if data is None or Path(data) in needs:
+            continue
+        card = read_card(cards / f"{model}.onnx").dataset
+        render = card.get("command")
+        valid = isinstance(render, list) and render[:1] == ["dataset"] and all(isinstance(a, str) for a in render)
+        needs[Path(data)] = DataNeed(Path(data), (cards / f"{model}.onnx").with_suffix(".json"),
+                                     card.get("hash") if isinstance(card.get("hash"), str) else None,
+                                     render if valid else None)
+    return list(needs.values())
+
+
+def check_data(need: DataNeed, *, any_data: bool) -> None:
+    """Refuse a rendered dataset whose hash is not the one ``need.card`` was trained on."""
+    from robot.errors import UsageError
+    from robot.learn.dataset import dataset_hash
+
+    found = dataset_hash(need.path)
+    if found is None or need.expected_hash is None or found == need.expected_hash or any_data:
+        return
+    fix = (f"render the card's own with `robot {' '.join(shlex.quote(a) for a in need.render)} --out "
+           f"ROOT/{need.path.name}` and pass --data-root ROOT, or pass --any-data to train on this one"
+           if need.render else "pass --any-data to train on it as it is")
+    raise UsageError(f"{need.path}: the dataset's hash is {found}, not the {need.expected_hash} that {need.card} "
+                     f"records (another dataset, or another version of it); {fix}")
+
+
+def _missing(need: DataNeed) -> str:
+    how = (f"render it with `robot {' '.join(shlex.quote(a) for a in need.render)} --out {shlex.quote(str(need.path))}` "
+           "or pass --render, which does" if need.render else
+           f"{need.card} does not record how to render it (no `dataset.command`): put the dataset there")
+    return f"{need.path}: no such dataset, which {need.card} was trained on; {how}, or point --data-root at the folder holding it"
+
+
 def run_all(args: argparse.Namespace) -> int:
+    import contextlib
+    import sys
+
     from robot.cli import build_parser
+    from robot.errors import UsageError
     from robot.inference import MODELS_DIR
 
     cards = args.cards if args.cards is not None else MODELS_DIR
     out_dir = args.models_dir if args.models_dir is not None else cards
-    plan = [(model, [*command, "--out", str(out_dir / f"{model}.onnx")]) for model, command in committed_commands(cards)]
+    plan = []
+    for model, command in committed_commands(cards):
+        if args.data_root is not None:
+            command = rerooted(command, args.data_root)
+        plan.append((model, [*command, "--out", str(out_dir / f"{model}.onnx")]))
+    needs = data_needs(cards, plan)
+    missing = [need for need in needs if not need.path.exists()]
+    for need in missing:
+        if not (args.render and need.render):
+            if not args.dry_run:
+                raise UsageError(_missing(need))
+            print(f"# {_missing(need)}", file=sys.stderr)
+    renders = [[*need.render, "--out", str(need.path)] for need in missing if args.render and need.render]
     if args.dry_run:
-        for _, argv in plan:
+        for need in needs:
+            if need.path.exists():
+                try:
+                    check_data(need, any_data=args.any_data)
+                except UsageError as exc:
+                    print(f"# {exc}", file=sys.stderr)
+        for argv in [*renders, *(argv for _, argv in plan)]:
             print("robot " + " ".join(shlex.quote(a) for a in argv))
         return 0
+    for argv in renders:
+        sub_args = build_parser().parse_args(argv)
+        with contextlib.redirect_stdout(sys.stderr):  # stdout is for the trainings' figures (--json)
+            sub_args.func(sub_args)
+    for need in needs:        # every dataset before any training: a wrong one costs no hours
+        check_data(need, any_data=args.any_data)
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {}
     for model, argv in plan:

@@ -195,6 +195,68 @@ def index_hash(root: Path) -> str:
     return digest.hexdigest()
 
 
+def _runs(values: Sequence[int]) -> list[str]:
+    """``[0, 1, 2, 5]`` -> ``["0-2", "5"]``: runs of consecutive integers, in the given order."""
+    runs: list[list[int]] = []
+    for v in values:
+        if runs and v == runs[-1][-1] + 1:
+            runs[-1].append(v)
+        else:
+            runs.append([v])
+    return [str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs]
+
+
+def _ranges(values: Sequence[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2,5"`` (the form ``--seeds`` reads)."""
+    return ",".join(_runs(values))
+
+
+def _world_list(sources: Sequence[str]) -> str:
+    """World sources for ``--worlds``, consecutive ``generated:N`` folded into ``generated:A-B``."""
+    out: list[str] = []
+    numbers: list[int] = []
+    for source in sources:
+        n = source.removeprefix("generated:")
+        if source.startswith("generated:") and n.isdigit():
+            numbers.append(int(n))
+            continue
+        out += [f"generated:{r}" for r in _runs(numbers)] + [source]
+        numbers = []
+    return ",".join(out + [f"generated:{r}" for r in _runs(numbers)])
+
+
+def render_command(meta: dict[str, Any]) -> list[str] | None:
+    """The ``robot dataset`` arguments (without ``--out``) that render the dataset whose
+    dataset.json is ``meta`` again, frame for frame: every episode is seeded, so the same
+    worlds, seeds, splits and jitter give the same records, the same :func:`index_hash` and
+    (with the same renderer) the same PNGs. None when ``meta`` was not written by
+    ``robot dataset`` (no ``generator`` with its plan)."""
+    g, splits = meta.get("generator"), meta.get("splits")
+    keys = ("worlds", "seeds", "frames_per_world", "augment", "height_jitter_m", "pitch_jitter_deg")
+    if not (isinstance(g, dict) and g.get("command") == "robot dataset" and isinstance(splits, dict)
+            and all(k in g for k in keys)):
+        return None
+    command = ["dataset", "--worlds", _world_list(g["worlds"]), "--seeds", _ranges(g["seeds"]),
+               "--frames-per-world", str(g["frames_per_world"]),
+               "--split-test", ",".join(splits.get("test", [])), "--split-val", ",".join(splits.get("val", []))]
+    for flag, key in (("--val-seeds", "val_seeds"), ("--test-seeds", "test_seeds")):
+        if g.get(key):
+            command += [flag, _ranges(g[key])]
+    command += ["--looks", str(g.get("looks", "kind")), "--augment", repr(float(g["augment"])),
+                "--height-jitter-m", repr(float(g["height_jitter_m"])),
+                "--pitch-jitter-deg", repr(float(g["pitch_jitter_deg"]))]
+    return command
+
+
+def dataset_hash(path: Path) -> str | None:
+    """The ``hash`` of the robot-dataset/1 folder at ``path`` (its dataset.json's), or None
+    when ``path`` holds no dataset.json (a folder of real images, a CSV, nothing)."""
+    meta = path / "dataset.json"
+    if not meta.is_file():
+        return None
+    return str(open_dataset(path).meta["hash"])
+
+
 # ---------------------------------------------------------------------------------------
 # writing
 
