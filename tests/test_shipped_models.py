@@ -38,6 +38,19 @@ def test_each_shipped_model_has_its_card_and_the_command_that_made_it(name: str)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
+def test_each_shipped_model_records_how_to_render_its_dataset(name: str) -> None:
+    """`robot train all --render` can rebuild the dataset: the card's `dataset.command` is a
+    `robot dataset` command its parser reads, on the test worlds every figure is measured on."""
+    from robot.cli import build_parser
+
+    dataset = read_card(MODELS_DIR / f"{name}.onnx").dataset
+    assert len(dataset["hash"]) == 64
+    args = build_parser().parse_args([*dataset["command"], "--out", "unused"])
+    assert args.func.__module__ == "robot.commands.dataset"
+    assert args.split_test == "office_c,atrium"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> None:
     """`robot train MODEL --data D` on one's own data trains what was shipped: every option
     but where the data is and how many threads is the parser's default."""
