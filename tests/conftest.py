@@ -56,9 +56,12 @@ def mock_pwm_factory() -> Iterator[MockFactory]:
 
 
 @pytest.fixture(autouse=True)
-def _no_pause_between_latency_rounds(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A model card's latency rounds are spread out in time (``LATENCY_PAUSE_S``) to measure a
-    real model on a noisy host; the tests' tiny trainings time nothing, so they do not wait."""
+def _card_latency_measured_quickly(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A model card's latency is measured in a fresh interpreter, in rounds spread out in time
+    (``LATENCY_IN_SUBPROCESS``, ``LATENCY_PAUSE_S``), for a real model on a noisy host; the
+    tests' tiny trainings time nothing that matters, so they measure in-process without
+    waiting (tests/test_inference.py runs the separate process once)."""
     import robot.learn.common
 
     monkeypatch.setattr(robot.learn.common, "LATENCY_PAUSE_S", 0.0)
+    monkeypatch.setattr(robot.learn.common, "LATENCY_IN_SUBPROCESS", False)

@@ -45,6 +45,37 @@ def test_export_writes_a_card_with_the_graph_shapes_parity_and_latency(tiny: Pat
     assert (card.latency_ms["rounds"], card.latency_ms["runs_per_round"]) == (5, 10)
 
 
+def test_the_card_latency_is_measured_in_a_process_without_pytorch(tiny: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """As the robot runs the model: ``python -m robot.latency`` in a fresh interpreter, whose
+    figures the card takes; a failing measurement names the file."""
+    import sys
+
+    import robot.learn.common
+    from robot.latency import measure_in_subprocess
+
+    assert "torch" in sys.modules  # this process trained the tiny model
+    measured = measure_in_subprocess(tiny, threads=(1, 2), rounds=2, per_round=3, pause_s=0.0)
+    assert measured["torch_loaded"] is False
+    assert set(measured) == {"threads_1", "threads_2", "torch_loaded"}
+    assert all(measured[k]["p99"] >= measured[k]["median"] > 0 for k in ("threads_1", "threads_2"))
+
+    monkeypatch.setattr(robot.learn.common, "LATENCY_IN_SUBPROCESS", True)
+    card = read_card(tiny)
+    again = tiny.parent / "again.onnx"
+    again.write_bytes(tiny.read_bytes())
+    finish_card(again, name="tiny", task="classify", preprocess={"size": [32, 32]}, classes=list(card.classes),
+                dataset={"hash": "x"}, training={"epochs": 0}, parameters=card.parameters, metrics={},
+                parity_max_abs=0.0, threads=(1,))
+    written = read_card(again).latency_ms
+    assert written["process"] == "separate, without PyTorch" and written["threads_1"]["median"] > 0
+
+    broken = tiny.parent / "broken.onnx"
+    broken.write_bytes(b"not a model")
+    (tiny.parent / "broken.json").write_text((tiny.parent / "tiny.json").read_text())
+    with pytest.raises(RuntimeError, match=r"broken.onnx: measuring its latency in a separate process failed \(exit 1\)"):
+        measure_in_subprocess(broken, threads=(1,), rounds=1, per_round=1, pause_s=0.0)
+
+
 def test_latency_rounds_take_turns_pause_between_rounds_and_keep_a_slow_round_out_of_the_median(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from robot.errors import UsageError
-from robot.inference import ModelCard, OnnxModel, TensorSpec, latency_rounds, write_card
+from robot.inference import ModelCard, OnnxModel, TensorSpec, write_card
 from robot.loop import DEVICE_PRESETS
 
 #: largest difference allowed between PyTorch's and onnxruntime's outputs on the same input
@@ -411,6 +411,8 @@ def onnx_specs(path: str | Path) -> tuple[tuple[TensorSpec, ...], tuple[TensorSp
 LATENCY_ROUNDS = 5
 LATENCY_RUNS_PER_ROUND = 10
 LATENCY_PAUSE_S = 0.5
+#: measure in a fresh interpreter without PyTorch (:mod:`robot.latency`)
+LATENCY_IN_SUBPROCESS = True
 
 
 def finish_card(
@@ -431,19 +433,26 @@ def finish_card(
     (x ``PI4_NUMERIC_FACTOR``), and write the card beside the model.
 
     The latency is taken in :data:`LATENCY_ROUNDS` rounds of :data:`LATENCY_RUNS_PER_ROUND`
-    runs, interleaving the thread counts, :data:`LATENCY_PAUSE_S` apart, after the garbage
-    collector has run (:func:`robot.inference.latency_rounds`): measured once, straight after
-    a training freed gigabytes, the detector's median was twice what it was a minute later."""
+    runs, interleaving the thread counts, :data:`LATENCY_PAUSE_S` apart
+    (:func:`robot.inference.latency_rounds`), in a fresh interpreter without PyTorch
+    (:mod:`robot.latency`), as the robot runs the model: measured once, in the training process
+    straight after the training, the detector's median was twice what it was a minute later.
+    With :data:`LATENCY_IN_SUBPROCESS` off (the tests' tiny models) it is measured here."""
     import gc
+
+    from robot.latency import measure, measure_in_subprocess
 
     inputs, outputs = onnx_specs(path)
     card = ModelCard(name=name, task=task, inputs=inputs, outputs=outputs, preprocess=preprocess, classes=tuple(classes))
-    latency: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR,
-                               "rounds": LATENCY_ROUNDS, "runs_per_round": LATENCY_RUNS_PER_ROUND}
+    write_card(path, card)  # the card the measuring process opens the model with; rewritten below
     gc.collect()
-    measured = latency_rounds({n: (OnnxModel(path, threads=n, card=card), 1) for n in threads},
-                              rounds=LATENCY_ROUNDS, per_round=LATENCY_RUNS_PER_ROUND, pause_s=LATENCY_PAUSE_S)
-    for n, figures in measured.items():
+    how = {"threads": threads, "rounds": LATENCY_ROUNDS, "per_round": LATENCY_RUNS_PER_ROUND, "pause_s": LATENCY_PAUSE_S}
+    measured = measure_in_subprocess(Path(path), **how) if LATENCY_IN_SUBPROCESS else measure(Path(path), **how)
+    latency: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR, "rounds": LATENCY_ROUNDS,
+                               "runs_per_round": LATENCY_RUNS_PER_ROUND,
+                               "process": "separate, without PyTorch" if LATENCY_IN_SUBPROCESS else "the training's"}
+    for n in threads:
+        figures = measured[f"threads_{n}"]
         latency[f"threads_{n}"] = {**figures, "pi4_estimate_median": round(figures["median"] * PI4_NUMERIC_FACTOR, 3)}
     card = ModelCard(
         name=name,
