@@ -95,7 +95,7 @@ def test_train_all_renders_a_missing_dataset_and_trains_the_same_model(
     # not there, no --render: the run stops before training, naming the folder and the command that renders it
     assert main(base) == 2
     err = capsys.readouterr().err
-    assert f"{root / 'tiny'}: no such dataset, which {models / 'classifier.json'} was trained on" in err
+    assert f"{root / 'tiny'}: no such dataset, not the dataset {models / 'classifier.json'} was trained on" in err
     assert f"robot {render} --out {root / 'tiny'}" in err and err.count("\n") == 1
     assert not again.exists()
 
@@ -108,8 +108,15 @@ def test_train_all_renders_a_missing_dataset_and_trains_the_same_model(
     assert main([*base, "--dry-run", "--render"]) == 0
     out, err = capsys.readouterr()
     assert out.splitlines()[0] == f"robot {render} --out {root / 'tiny'}" and len(out.splitlines()) == 2
-    assert err == ""
-    assert not root.exists()
+    assert err == "" and not root.exists()
+
+    # a render that stopped half-way (split folders, no dataset.json) is rendered again over itself
+    (root / "tiny" / "train" / "office-s0").mkdir(parents=True)
+    assert main([*base, "--dry-run", "--render"]) == 0
+    out, err = capsys.readouterr()
+    assert out.splitlines()[0] == f"robot {render} --out {root / 'tiny'} --overwrite" and err == ""
+    assert main(base) == 2
+    assert f"{root / 'tiny'}: an unfinished render (no dataset.json)" in capsys.readouterr().err
 
     # --render: the very dataset (its hash is the card's) and the very model
     assert main([*base, "--render", "--json"]) == 0

@@ -229,11 +229,21 @@ def check_data(need: DataNeed, *, any_data: bool) -> None:
                      f"records (another dataset, or another version of it); {fix}")
 
 
+def unfinished(path: Path) -> bool:
+    """True for a folder ``robot dataset`` began and did not finish (split folders, no dataset.json)."""
+    from robot.learn.dataset import SPLITS
+
+    return (path.is_dir() and not (path / "dataset.json").exists()
+            and any((path / split).is_dir() for split in SPLITS))
+
+
 def _missing(need: DataNeed) -> str:
-    how = (f"render it with `robot {' '.join(shlex.quote(a) for a in need.render)} --out {shlex.quote(str(need.path))}` "
-           "or pass --render, which does" if need.render else
+    what = ("an unfinished render (no dataset.json)" if unfinished(need.path) else "no such dataset")
+    flags = " --overwrite" if unfinished(need.path) else ""
+    how = (f"render it with `robot {' '.join(shlex.quote(a) for a in need.render)} --out {shlex.quote(str(need.path))}"
+           f"{flags}` or pass --render, which does" if need.render else
            f"{need.card} does not record how to render it (no `dataset.command`): put the dataset there")
-    return f"{need.path}: no such dataset, which {need.card} was trained on; {how}, or point --data-root at the folder holding it"
+    return f"{need.path}: {what}, not the dataset {need.card} was trained on; {how}, or point --data-root at the folder holding it"
 
 
 def run_all(args: argparse.Namespace) -> int:
@@ -252,16 +262,17 @@ def run_all(args: argparse.Namespace) -> int:
             command = rerooted(command, args.data_root)
         plan.append((model, [*command, "--out", str(out_dir / f"{model}.onnx")]))
     needs = data_needs(cards, plan)
-    missing = [need for need in needs if not need.path.exists()]
+    missing = [need for need in needs if not need.path.exists() or unfinished(need.path)]
     for need in missing:
         if not (args.render and need.render):
             if not args.dry_run:
                 raise UsageError(_missing(need))
             print(f"# {_missing(need)}", file=sys.stderr)
-    renders = [[*need.render, "--out", str(need.path)] for need in missing if args.render and need.render]
+    renders = [[*need.render, "--out", str(need.path), *(["--overwrite"] if unfinished(need.path) else [])]
+               for need in missing if args.render and need.render]
     if args.dry_run:
         for need in needs:
-            if need.path.exists():
+            if need not in missing:
                 try:
                     check_data(need, any_data=args.any_data)
                 except UsageError as exc:
