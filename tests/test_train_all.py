@@ -95,7 +95,7 @@ def test_train_all_renders_a_missing_dataset_and_trains_the_same_model(
     # not there, no --render: the run stops before training, naming the folder and the command that renders it
     assert main(base) == 2
     err = capsys.readouterr().err
-    assert f"{root / 'tiny'}: no such dataset, not the dataset {models / 'classifier.json'} was trained on" in err
+    assert f"{root / 'tiny'} ({models / 'classifier.json'} was trained on it): no such dataset; render it with" in err
     assert f"robot {render} --out {root / 'tiny'}" in err and err.count("\n") == 1
     assert not again.exists()
 
@@ -104,7 +104,7 @@ def test_train_all_renders_a_missing_dataset_and_trains_the_same_model(
     out, err = capsys.readouterr()
     assert out.splitlines() == [f"robot train classifier --data {root / 'tiny'} --size 32 --epochs 2 --threads 1 "
                                 f"--out {again / 'classifier.onnx'}"]
-    assert err.startswith(f"# {root / 'tiny'}: no such dataset")
+    assert err.startswith(f"# {root / 'tiny'} ({models / 'classifier.json'} was trained on it): no such dataset")
     assert main([*base, "--dry-run", "--render"]) == 0
     out, err = capsys.readouterr()
     assert out.splitlines()[0] == f"robot {render} --out {root / 'tiny'}" and len(out.splitlines()) == 2
@@ -116,7 +116,7 @@ def test_train_all_renders_a_missing_dataset_and_trains_the_same_model(
     out, err = capsys.readouterr()
     assert out.splitlines()[0] == f"robot {render} --out {root / 'tiny'} --overwrite" and err == ""
     assert main(base) == 2
-    assert f"{root / 'tiny'}: an unfinished render (no dataset.json)" in capsys.readouterr().err
+    assert f"{root / 'tiny'} ({models / 'classifier.json'} was trained on it): an unfinished render (no dataset.json)" in capsys.readouterr().err
 
     # --render: the very dataset (its hash is the card's) and the very model
     assert main([*base, "--render", "--json"]) == 0

@@ -243,7 +243,7 @@ def _missing(need: DataNeed) -> str:
     how = (f"render it with `robot {' '.join(shlex.quote(a) for a in need.render)} --out {shlex.quote(str(need.path))}"
            f"{flags}` or pass --render, which does" if need.render else
            f"{need.card} does not record how to render it (no `dataset.command`): put the dataset there")
-    return f"{need.path}: {what}, not the dataset {need.card} was trained on; {how}, or point --data-root at the folder holding it"
+    return f"{need.path} ({need.card} was trained on it): {what}; {how}, or point --data-root at the folder holding it"
 
 
 def run_all(args: argparse.Namespace) -> int:
