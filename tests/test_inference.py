@@ -75,6 +75,18 @@ def test_the_card_latency_is_measured_in_a_process_without_pytorch(tiny: Path, m
     with pytest.raises(RuntimeError, match=r"broken.onnx: measuring its latency in a separate process failed \(exit 1\)"):
         measure_in_subprocess(broken, threads=(1,), rounds=1, per_round=1, pause_s=0.0)
 
+    # a measurement that fails leaves no half-written card beside the model
+    def failing(path: Path, **_: object) -> dict:
+        raise RuntimeError(f"{path}: measuring its latency in a separate process failed (exit 1): test")
+
+    monkeypatch.setattr("robot.latency.measure_in_subprocess", failing)
+    (tiny.parent / "again.json").unlink()
+    with pytest.raises(RuntimeError, match="again.onnx: measuring its latency"):
+        finish_card(again, name="tiny", task="classify", preprocess={"size": [32, 32]}, classes=list(card.classes),
+                    dataset={"hash": "x"}, training={"epochs": 0}, parameters=card.parameters, metrics={},
+                    parity_max_abs=0.0, threads=(1,))
+    assert not (tiny.parent / "again.json").exists()
+
 
 def test_latency_rounds_take_turns_pause_between_rounds_and_keep_a_slow_round_out_of_the_median(
     monkeypatch: pytest.MonkeyPatch,

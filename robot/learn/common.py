@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from robot.errors import UsageError
-from robot.inference import ModelCard, OnnxModel, TensorSpec, write_card
+from robot.inference import ModelCard, OnnxModel, TensorSpec, card_path, write_card
 from robot.loop import DEVICE_PRESETS
 
 #: largest difference allowed between PyTorch's and onnxruntime's outputs on the same input
@@ -447,7 +447,12 @@ def finish_card(
     write_card(path, card)  # the card the measuring process opens the model with; rewritten below
     gc.collect()
     how = {"threads": threads, "rounds": LATENCY_ROUNDS, "per_round": LATENCY_RUNS_PER_ROUND, "pause_s": LATENCY_PAUSE_S}
-    measured = measure_in_subprocess(Path(path), **how) if LATENCY_IN_SUBPROCESS else measure(Path(path), **how)
+    measured: dict[str, Any] | None = None
+    try:
+        measured = measure_in_subprocess(Path(path), **how) if LATENCY_IN_SUBPROCESS else measure(Path(path), **how)
+    finally:
+        if measured is None:  # the measurement failed or was interrupted: no half-written card beside the model
+            card_path(path).unlink(missing_ok=True)
     latency: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR, "rounds": LATENCY_ROUNDS,
                                "runs_per_round": LATENCY_RUNS_PER_ROUND,
                                "process": "separate, without PyTorch" if LATENCY_IN_SUBPROCESS else "the training's"}
