@@ -19,6 +19,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+#: the defaults: rounds interleaving the thread counts, timed runs per count and round, pause between rounds (s)
+ROUNDS = 5
+RUNS_PER_ROUND = 10
+PAUSE_S = 0.5
+
 
 def measure(path: Path, *, threads: Sequence[int], rounds: int, per_round: int, pause_s: float) -> dict[str, Any]:
     """:func:`robot.inference.latency_rounds` of ``path`` (its card beside it) at each thread count."""
@@ -56,9 +61,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m robot.latency", description=__doc__.splitlines()[0])
     p.add_argument("model", type=Path, help="an .onnx file with its model card beside it")
     p.add_argument("--threads", type=_threads, default=[1, 3], help="onnxruntime thread counts (default 1,3)")
-    p.add_argument("--rounds", type=int, default=5, help="rounds interleaving the thread counts (default 5)")
-    p.add_argument("--runs-per-round", type=int, default=10, help="timed runs per thread count and round (default 10)")
-    p.add_argument("--pause-s", type=float, default=0.5, help="pause between rounds, s (default 0.5)")
+    p.add_argument("--rounds", type=int, default=ROUNDS, help=f"rounds interleaving the thread counts (default {ROUNDS})")
+    p.add_argument("--runs-per-round", type=int, default=RUNS_PER_ROUND,
+                   help=f"timed runs per thread count and round (default {RUNS_PER_ROUND})")
+    p.add_argument("--pause-s", type=float, default=PAUSE_S, help=f"pause between rounds, s (default {PAUSE_S})")
     args = p.parse_args(argv)
     print(json.dumps(measure(args.model, threads=args.threads, rounds=args.rounds, per_round=args.runs_per_round,
                              pause_s=args.pause_s)))

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from robot import latency
 from robot.errors import UsageError
 from robot.inference import ModelCard, OnnxModel, TensorSpec, card_path, write_card
 from robot.loop import DEVICE_PRESETS
@@ -407,10 +408,10 @@ def onnx_specs(path: str | Path) -> tuple[tuple[TensorSpec, ...], tuple[TensorSp
     return tuple(spec(n) for n in session.get_inputs()), tuple(spec(n) for n in session.get_outputs())
 
 
-#: how a card's latency is measured (:func:`finish_card`)
-LATENCY_ROUNDS = 5
-LATENCY_RUNS_PER_ROUND = 10
-LATENCY_PAUSE_S = 0.5
+#: how a card's latency is measured (:func:`finish_card`): ``python -m robot.latency``'s defaults
+LATENCY_ROUNDS = latency.ROUNDS
+LATENCY_RUNS_PER_ROUND = latency.RUNS_PER_ROUND
+LATENCY_PAUSE_S = latency.PAUSE_S
 #: measure in a fresh interpreter without PyTorch (:mod:`robot.latency`)
 LATENCY_IN_SUBPROCESS = True
 
@@ -438,40 +439,27 @@ def finish_card(
     (:mod:`robot.latency`), as the robot runs the model: measured once, in the training process
     straight after the training, the detector's median was twice what it was a minute later.
     With :data:`LATENCY_IN_SUBPROCESS` off (the tests' tiny models) it is measured here."""
-    import gc
-
-    from robot.latency import measure, measure_in_subprocess
+    from dataclasses import replace
 
     inputs, outputs = onnx_specs(path)
     card = ModelCard(name=name, task=task, inputs=inputs, outputs=outputs, preprocess=preprocess, classes=tuple(classes))
     write_card(path, card)  # the card the measuring process opens the model with; rewritten below
-    gc.collect()
     how = {"threads": threads, "rounds": LATENCY_ROUNDS, "per_round": LATENCY_RUNS_PER_ROUND, "pause_s": LATENCY_PAUSE_S}
     measured: dict[str, Any] | None = None
     try:
-        measured = measure_in_subprocess(Path(path), **how) if LATENCY_IN_SUBPROCESS else measure(Path(path), **how)
+        measure = latency.measure_in_subprocess if LATENCY_IN_SUBPROCESS else latency.measure
+        measured = measure(Path(path), **how)
     finally:
         if measured is None:  # the measurement failed or was interrupted: no half-written card beside the model
             card_path(path).unlink(missing_ok=True)
-    latency: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR, "rounds": LATENCY_ROUNDS,
-                               "runs_per_round": LATENCY_RUNS_PER_ROUND,
-                               "process": "separate, without PyTorch" if LATENCY_IN_SUBPROCESS else "the training's"}
+    timed: dict[str, Any] = {"machine": _machine(), "pi4_factor": PI4_NUMERIC_FACTOR, "rounds": LATENCY_ROUNDS,
+                             "runs_per_round": LATENCY_RUNS_PER_ROUND,
+                             "process": "separate, without PyTorch" if LATENCY_IN_SUBPROCESS else "the training's"}
     for n in threads:
         figures = measured[f"threads_{n}"]
-        latency[f"threads_{n}"] = {**figures, "pi4_estimate_median": round(figures["median"] * PI4_NUMERIC_FACTOR, 3)}
-    card = ModelCard(
-        name=name,
-        task=task,
-        inputs=inputs,
-        outputs=outputs,
-        preprocess=preprocess,
-        classes=tuple(classes),
-        dataset=dataset,
-        training={**training, "onnx_parity_max_abs": parity_max_abs},
-        parameters=parameters,
-        metrics=metrics,
-        latency_ms=latency,
-    )
+        timed[f"threads_{n}"] = {**figures, "pi4_estimate_median": round(figures["median"] * PI4_NUMERIC_FACTOR, 3)}
+    card = replace(card, dataset=dataset, training={**training, "onnx_parity_max_abs": parity_max_abs},
+                   parameters=parameters, metrics=metrics, latency_ms=timed)
     write_card(path, card)
     return card
 
