@@ -193,6 +193,13 @@ class DataNeed:
     card: Path
     expected_hash: str | None
     render: list[str] | None
+    #: a render that stopped half-way is there (split folders, no dataset.json)
+    unfinished: bool = False
+
+    @property
+    def missing(self) -> bool:
+        """Not there, or not finished: ``--render`` renders it (again)."""
+        return self.unfinished or not self.path.exists()
 
 
 def data_needs(cards: Path, plan: list[tuple[str, list[str]]]) -> list[DataNeed]:
@@ -210,7 +217,7 @@ def data_needs(cards: Path, plan: list[tuple[str, list[str]]]) -> list[DataNeed]
         valid = isinstance(render, list) and render[:1] == ["dataset"] and all(isinstance(a, str) for a in render)
         needs[Path(data)] = DataNeed(Path(data), (cards / f"{model}.onnx").with_suffix(".json"),
                                      card.get("hash") if isinstance(card.get("hash"), str) else None,
-                                     render if valid else None)
+                                     render if valid else None, unfinished(Path(data)))
     return list(needs.values())
 
 
@@ -238,8 +245,8 @@ def unfinished(path: Path) -> bool:
 
 
 def _missing(need: DataNeed) -> str:
-    what = ("an unfinished render (no dataset.json)" if unfinished(need.path) else "no such dataset")
-    flags = " --overwrite" if unfinished(need.path) else ""
+    what = "an unfinished render (no dataset.json)" if need.unfinished else "no such dataset"
+    flags = " --overwrite" if need.unfinished else ""
     how = (f"render it with `robot {' '.join(shlex.quote(a) for a in need.render)} --out {shlex.quote(str(need.path))}"
            f"{flags}` or pass --render, which does" if need.render else
            f"{need.card} does not record how to render it (no `dataset.command`): put the dataset there")
@@ -262,17 +269,17 @@ def run_all(args: argparse.Namespace) -> int:
             command = rerooted(command, args.data_root)
         plan.append((model, [*command, "--out", str(out_dir / f"{model}.onnx")]))
     needs = data_needs(cards, plan)
-    missing = [need for need in needs if not need.path.exists() or unfinished(need.path)]
+    missing = [need for need in needs if need.missing]
     for need in missing:
         if not (args.render and need.render):
             if not args.dry_run:
                 raise UsageError(_missing(need))
             print(f"# {_missing(need)}", file=sys.stderr)
-    renders = [[*need.render, "--out", str(need.path), *(["--overwrite"] if unfinished(need.path) else [])]
+    renders = [[*need.render, "--out", str(need.path), *(["--overwrite"] if need.unfinished else [])]
                for need in missing if args.render and need.render]
     if args.dry_run:
         for need in needs:
-            if need not in missing:
+            if not need.missing:
                 try:
                     check_data(need, any_data=args.any_data)
                 except UsageError as exc:
