@@ -21,10 +21,14 @@ def write_tiny_dataset(
     val: Sequence[str] = ("corridor",),
     seeds: Sequence[int] = (0,),
     augment: float = 0.4,
+    pitch_jitter_deg: float = 2.0,
+    height_jitter_m: float = 0.01,
 ) -> Path:
-    """Render the dataset into ``out`` (missing or empty) and return ``out``."""
+    """Render the dataset into ``out`` (missing or empty) and return ``out``; the camera
+    jitter defaults are ``robot dataset``'s."""
     from robot.learn.dataset import make_plan, write_dataset
 
-    plan = make_plan(list(worlds), list(seeds), frames_per_world, list(test), list(val), augment)
+    plan = make_plan(list(worlds), list(seeds), frames_per_world, list(test), list(val), augment,
+                     pitch_jitter_deg=pitch_jitter_deg, height_jitter_m=height_jitter_m)
     write_dataset(Path(out), plan)
     return Path(out)

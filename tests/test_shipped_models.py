@@ -2,8 +2,8 @@
 
 A few frames of office_c and atrium (the worlds every model's test split is drawn from, never
 trained on) are rendered by the real renderer, with paper 000's augmentations on a part of
-them, and each shipped model is scored by its ``robot eval`` code through onnxruntime, as a
-user would. The frames are few (48), so the bars sit below the figures measured on the 4800
+them (for the position MLP, like its dataset, by a calibrated camera without them), and each
+shipped model is scored by its ``robot eval`` code through onnxruntime, as a user would. The frames are few (48), so the bars sit below the figures measured on the 4800
 test frames (docs/models.md); they catch a broken export, a card that no longer matches its
 file, or preprocessing that drifted from the training's.
 """
@@ -17,7 +17,7 @@ import pytest
 
 from robot.inference import MODELS_DIR, read_card
 
-SHIPPED = ("classifier", "segment", "detector")
+SHIPPED = ("classifier", "segment", "position", "detector")
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +29,22 @@ def test_worlds(tmp_path_factory: pytest.TempPathFactory) -> Path:
                               worlds=("office", "office_c", "atrium"), test=("office_c", "atrium"), val=())
 
 
+@pytest.fixture(scope="module")
+def calibrated_camera(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same worlds seen by a calibrated mount, as the position model's dataset is
+    rendered (pitch within 0.25 degrees, height within 2 mm, no augmentation)."""
+    from tests.dataset_fixture import write_tiny_dataset
+
+    return write_tiny_dataset(tmp_path_factory.mktemp("calibrated") / "data", frames_per_world=24,
+                              worlds=("office", "office_c", "atrium"), test=("office_c", "atrium"), val=(),
+                              augment=0.0, pitch_jitter_deg=0.25, height_jitter_m=0.002)
+
+
 @pytest.mark.parametrize("name", SHIPPED)
 def test_each_shipped_model_has_its_card_and_the_command_that_made_it(name: str) -> None:
     card = read_card(MODELS_DIR / f"{name}.onnx")
-    assert card.name == name and card.classes
+    assert card.name == name
+    assert bool(card.classes) == (name != "position")  # the position MLP regresses metres
     assert card.training["command"][:2] == ["train", name]
     assert card.training["onnx_parity_max_abs"] <= 1e-4
 
@@ -96,3 +108,13 @@ def test_shipped_classifier_names_the_obstacles_of_unseen_worlds(test_worlds: Pa
 
     result = evaluate(argparse.Namespace(data=test_worlds, model=None, json=True))
     assert result["precision"] >= 0.95 and result["recall"] >= 0.95  # 0.980 / 0.985 on sim-v4's test crops
+
+
+def test_shipped_position_mlp_places_the_obstacles_of_unseen_worlds(calibrated_camera: Path) -> None:
+    from robot.eval.position import evaluate
+
+    result = evaluate(argparse.Namespace(data=calibrated_camera, model=None, seed=0))
+    assert result["samples"] >= 40
+    # 12.0 / 3.1 cm on sim-pos2's 826 test boxes (the mathematical solution 13.2 / 3.2); a
+    # broken export or feature scaling is off by metres
+    assert result["mlp"]["mean_err_x_cm"] <= 20 and result["mlp"]["mean_err_y_cm"] <= 6
