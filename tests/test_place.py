@@ -141,8 +141,10 @@ def test_training_writes_a_checked_model_and_its_card(trained: tuple[Path, Path,
     data, out, metrics = trained
     card = read_card(out)
     assert card.task == "place" and card.classes == PLACES
-    assert card.inputs[0].shape == ("batch", 3, 24, 32) and card.outputs[0].shape == ("batch", 2)
-    assert card.preprocess["size"] == [32, 24] and card.preprocess["channels"] == "rgb"
+    # the defaults: the committed model's input and normalisation
+    assert card.inputs[0].shape == ("batch", 3, 36, 48) and card.outputs[0].shape == ("batch", 2)
+    assert card.preprocess["size"] == [48, 36] and card.preprocess["channels"] == "rgb"
+    assert card.preprocess["normalise"] == "image"
     assert card.training["onnx_parity_max_abs"] <= 1e-4
     assert card.training["optimizer"] == "Adam" and card.training["lr"] == 5e-4
     assert card.dataset["layout"] == "robot-dataset/1" and card.dataset["frames"] == {"train": 24, "val": 8, "test": 12}
@@ -202,11 +204,13 @@ def test_a_band_model_trains_evaluates_and_runs_on_its_rows_only(tmp_path: Path)
     from robot.learn import place
     from robot.perception.place import PlaceClassifier
 
-    # the fixture's walls (the upper half) tell the kinds apart; a model of the upper quarter only
+    # the fixture's walls (the upper half) tell the kinds apart; a model of the upper quarter
+    # only, which is one colour: normalised by the training set's statistics, since an image's
+    # own would take that colour out
     data = write_fixture_dataset(tmp_path / "data")
     out = tmp_path / "band.onnx"
     metrics = place.train(train_args("place", data, out, "--rows", "0:0.25", "--size", "32x16", "--epochs", "6",
-                                     "--batch-size", "8"))
+                                     "--batch-size", "8", "--normalise", "dataset"))
     card = read_card(out)
     assert card.preprocess["rows"] == [0.0, 0.25] and card.inputs[0].shape == ("batch", 3, 16, 32)
     assert metrics["accuracy"] >= 0.9

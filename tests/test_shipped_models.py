@@ -17,7 +17,7 @@ import pytest
 
 from robot.inference import MODELS_DIR, read_card
 
-SHIPPED = ("classifier", "segment", "position", "detector")
+SHIPPED = ("place", "classifier", "segment", "position", "detector")
 
 
 @pytest.fixture(scope="module")
@@ -118,3 +118,16 @@ def test_shipped_position_mlp_places_the_obstacles_of_unseen_worlds(calibrated_c
     # 12.0 / 3.1 cm on sim-pos2's 826 test boxes (the mathematical solution 13.2 / 3.2); a
     # broken export or feature scaling is off by metres
     assert result["mlp"]["mean_err_x_cm"] <= 20 and result["mlp"]["mean_err_y_cm"] <= 6
+
+
+def test_shipped_place_model_names_the_room_kinds_of_unseen_worlds(test_worlds: Path) -> None:
+    from robot.eval.place import evaluate
+
+    card = read_card(MODELS_DIR / "place.onnx")
+    assert card.preprocess["size"] == [48, 36] and card.preprocess["normalise"] == "image"
+    result = evaluate(argparse.Namespace(data=test_worlds, model=None, json=True))
+    assert result["frames"] == 48
+    # 0.875 here (2 of the 48 frames show only the next room); 0.933 on sim-v4's 4800 test
+    # frames, short of the 0.97 target
+    assert result["accuracy"] >= 0.8
+

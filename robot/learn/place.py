@@ -4,8 +4,10 @@ Three blocks: two 3x3 convolutions with 64 filters (stride 1), two 5x5 with 128 
 two 5x5 with 256 (stride 2), ReLU after each, average pooling after each block, then the dense
 layer on the flattened features; Adam with learning rate 0.0005, cross-entropy. The input is
 the whole camera frame (or the band of rows ``--rows`` names) shrunk to ``--size`` (default
-32x24, area averaging), RGB, normalised per channel by the training set's mean and standard
-deviation. The exported graph ends in a softmax: it returns one probability per place class.
+48x36, area averaging), RGB, normalised per channel by each image's own mean and standard
+deviation (``--normalise image``, default: the light level and colour taken out) or by the
+training set's (``--normalise dataset``). The exported graph ends in a softmax: it returns one
+probability per place class. The defaults are the committed model's recipe (docs/models.md).
 
 Data (``--data``):
 
@@ -42,8 +44,8 @@ from robot.learn.folders import (
 )
 from robot.perception.place import FULL_FRAME, place_input, shrink
 
-#: (W, H) of the committed model's input: 1/10 of the 320x240 camera frame
-DEFAULT_SIZE = (32, 24)
+#: (W, H) of the committed model's input: 3/20 of the 320x240 camera frame
+DEFAULT_SIZE = (48, 36)
 #: a rendered frame record's keys a class can come from: the room kind, or the room itself
 LABEL_KEYS: tuple[str, ...] = ("place", "room")
 #: light level (x nominal, ``lighting.level`` of a frame record) bins for the per-lighting figures
@@ -75,16 +77,19 @@ def _rows(text: str) -> tuple[float, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--size", type=_size, default=DEFAULT_SIZE, help="input WxH (default 32x24)")
+    p.add_argument("--size", type=_size, default=DEFAULT_SIZE, help="input WxH (default 48x36)")
     p.add_argument("--rows", type=_rows, default=FULL_FRAME,
                    help="the band of the frame the model sees, TOP:BOTTOM as fractions of the height "
                         "(default 0:1, the whole frame; 0.5:1 the lower half, the floor nearest the robot)")
-    p.add_argument("--epochs", type=int, default=12, help="passes over the training images (default 12)")
+    p.add_argument("--epochs", type=int, default=8,
+                   help="passes over the training images (default 8, the shipped recipe's over 59500 frames; "
+                        "a folder of a few hundred images needs 40 or more)")
     p.add_argument("--batch-size", type=int, default=64, help="default 64")
     p.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (default 0.0005, paper 000)")
     p.add_argument("--every", type=int, default=1, help="rendered data: use every Nth training frame (default 1)")
-    p.add_argument("--normalise", choices=("dataset", "image"), default="dataset",
-                   help="per-channel normalisation by the training set's statistics (default) or by each image's own")
+    p.add_argument("--normalise", choices=("dataset", "image"), default="image",
+                   help="per-channel normalisation by each image's own statistics (default: takes the light "
+                        "level and colour out) or by the training set's")
     p.add_argument("--geometric", action="store_true",
                    help="also augment with a random rotation (5 deg), shift (8 %%) and zoom (up to 1.15) per image")
     p.add_argument("--holdout", type=float, default=0.2, help="class folders: held-out fraction per class (default 0.2)")
