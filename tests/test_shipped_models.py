@@ -3,9 +3,10 @@
 A few frames of office_c and atrium (the worlds every model's test split is drawn from, never
 trained on) are rendered by the real renderer, with paper 000's augmentations on a part of
 them (for the position MLP, like its dataset, by a calibrated camera without them), and each
-shipped model is scored by its ``robot eval`` code through onnxruntime, as a user would. The frames are few (48), so the bars sit below the figures measured on the 4800
-test frames (docs/models.md); they catch a broken export, a card that no longer matches its
-file, or preprocessing that drifted from the training's.
+shipped model is scored by its ``robot eval`` code through onnxruntime, as a user would. The
+frames are few (48), so the bars sit below the figures measured on the 4800 test frames
+(docs/models.md); they catch a broken export, a card that no longer matches its file, or
+preprocessing that drifted from the training's.
 """
 
 from __future__ import annotations
@@ -130,4 +131,3 @@ def test_shipped_place_model_names_the_room_kinds_of_unseen_worlds(test_worlds: 
     # 0.875 here (2 of the 48 frames show only the next room); 0.933 on sim-v4's 4800 test
     # frames, short of the 0.97 target
     assert result["accuracy"] >= 0.8
-
