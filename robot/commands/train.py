@@ -110,8 +110,9 @@ def _train(args: argparse.Namespace) -> dict:  # type: ignore[type-arg]
 def _render_command(data: Path) -> list[str] | None:
     """The ``robot dataset`` arguments that render ``data`` again, if it is a rendered dataset."""
     from robot.learn.dataset import open_dataset, render_command
+    from robot.learn.folders import is_rendered_dataset
 
-    return render_command(open_dataset(data).meta) if (data / "dataset.json").is_file() else None
+    return render_command(open_dataset(data).meta) if is_rendered_dataset(data) else None
 
 
 def flag_value(command: list[str], flag: str) -> str | None:

@@ -251,10 +251,9 @@ def render_command(meta: dict[str, Any]) -> list[str] | None:
 def dataset_hash(path: Path) -> str | None:
     """The ``hash`` of the robot-dataset/1 folder at ``path`` (its dataset.json's), or None
     when ``path`` holds no dataset.json (a folder of real images, a CSV, nothing)."""
-    meta = path / "dataset.json"
-    if not meta.is_file():
-        return None
-    return str(open_dataset(path).meta["hash"])
+    from robot.learn.folders import is_rendered_dataset
+
+    return str(open_dataset(path).meta["hash"]) if is_rendered_dataset(path) else None
 
 
 # ---------------------------------------------------------------------------------------
