@@ -19,15 +19,17 @@ import pytest
 from robot.inference import MODELS_DIR, read_card
 
 SHIPPED = ("place", "classifier", "segment", "position", "detector")
+#: 24 frames of each test world; office only fills the training split the dataset format
+#: needs, nothing trains on it here
+TEST_WORLDS = {"frames_per_world": 24, "worlds": ("office", "office_c", "atrium"), "test": ("office_c", "atrium"),
+               "val": ()}
 
 
 @pytest.fixture(scope="module")
 def test_worlds(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from tests.dataset_fixture import write_tiny_dataset
 
-    # office only fills the training split the dataset format needs; nothing trains on it here
-    return write_tiny_dataset(tmp_path_factory.mktemp("shipped") / "data", frames_per_world=24,
-                              worlds=("office", "office_c", "atrium"), test=("office_c", "atrium"), val=())
+    return write_tiny_dataset(tmp_path_factory.mktemp("shipped") / "data", **TEST_WORLDS)
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +38,7 @@ def calibrated_camera(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rendered (pitch within 0.25 degrees, height within 2 mm, no augmentation)."""
     from tests.dataset_fixture import write_tiny_dataset
 
-    return write_tiny_dataset(tmp_path_factory.mktemp("calibrated") / "data", frames_per_world=24,
-                              worlds=("office", "office_c", "atrium"), test=("office_c", "atrium"), val=(),
+    return write_tiny_dataset(tmp_path_factory.mktemp("calibrated") / "data", **TEST_WORLDS,
                               augment=0.0, pitch_jitter_deg=0.25, height_jitter_m=0.002)
 
 
