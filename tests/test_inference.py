@@ -48,6 +48,7 @@ def test_export_writes_a_card_with_the_graph_shapes_parity_and_latency(tiny: Pat
 def test_the_card_latency_is_measured_in_a_process_without_pytorch(tiny: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """As the robot runs the model: ``python -m robot.latency`` in a fresh interpreter, whose
     figures the card takes; a failing measurement names the file."""
+    import functools
     import sys
 
     import robot.learn.common
@@ -63,9 +64,11 @@ def test_the_card_latency_is_measured_in_a_process_without_pytorch(tiny: Path, m
     card = read_card(tiny)
     again = tiny.parent / "again.onnx"
     again.write_bytes(tiny.read_bytes())
-    finish_card(again, name="tiny", task="classify", preprocess={"size": [32, 32]}, classes=list(card.classes),
-                dataset={"hash": "x"}, training={"epochs": 0}, parameters=card.parameters, metrics={},
-                parity_max_abs=0.0, threads=(1,))
+    finish_again = functools.partial(
+        finish_card, again, name="tiny", task="classify", preprocess={"size": [32, 32]}, classes=list(card.classes),
+        dataset={"hash": "x"}, training={"epochs": 0}, parameters=card.parameters, metrics={}, parity_max_abs=0.0,
+        threads=(1,))
+    finish_again()
     written = read_card(again).latency_ms
     assert written["process"] == "separate, without PyTorch" and written["threads_1"]["median"] > 0
 
@@ -82,9 +85,7 @@ def test_the_card_latency_is_measured_in_a_process_without_pytorch(tiny: Path, m
     monkeypatch.setattr("robot.latency.measure_in_subprocess", failing)
     (tiny.parent / "again.json").unlink()
     with pytest.raises(RuntimeError, match="again.onnx: measuring its latency"):
-        finish_card(again, name="tiny", task="classify", preprocess={"size": [32, 32]}, classes=list(card.classes),
-                    dataset={"hash": "x"}, training={"epochs": 0}, parameters=card.parameters, metrics={},
-                    parity_max_abs=0.0, threads=(1,))
+        finish_again()
     assert not (tiny.parent / "again.json").exists()
 
 
