@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from robot.cli import build_parser, main
+from robot.commands.train import flag_value, rerooted, with_flag
 from robot.learn.dataset import index_hash, open_dataset, render_command
 
 
@@ -22,6 +23,19 @@ def tiny(seed: int = 0) -> list[str]:
 
 def _files(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_the_flag_helpers_read_both_spellings_and_the_last_value_as_argparse_does(tmp_path: Path) -> None:
+    command = ["train", "segment", "--data", "/a/sim-v4", "--epochs", "3", "--data=/b/sim-v6"]
+    assert flag_value(command, "--data") == "/b/sim-v6"  # argparse keeps the last
+    assert flag_value(command, "--epochs") == "3"
+    assert flag_value(command, "--size") is None
+    assert flag_value(["train", "place", "--data"], "--data") is None  # no value after it
+    assert rerooted(command, tmp_path) == ["train", "segment", "--data", str(tmp_path / "sim-v4"), "--epochs", "3",
+                                           f"--data={tmp_path / 'sim-v6'}"]
+    assert with_flag(command, "--epochs", "5") == ["train", "segment", "--data", "/a/sim-v4", "--data=/b/sim-v6",
+                                                   "--epochs", "5"]
+    assert with_flag(command, "--data", None) == ["train", "segment", "--epochs", "3"]
 
 
 def test_render_command_spells_the_plan_in_the_flags_robot_dataset_reads() -> None:

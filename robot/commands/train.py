@@ -115,14 +115,24 @@ def _render_command(data: Path) -> list[str] | None:
     return render_command(open_dataset(data).meta) if is_rendered_dataset(data) else None
 
 
-def flag_value(command: list[str], flag: str) -> str | None:
-    """The value of ``flag`` in ``command`` (``--flag V`` or ``--flag=V``), None if absent."""
+def _flag_args(command: list[str], flag: str) -> list[tuple[int, str, str]]:
+    """Every occurrence of ``flag`` in ``command``: (index of the argument holding the value,
+    the prefix written before the value there, the value), for ``--flag V`` (prefix ``""``) and
+    ``--flag=V`` (prefix ``--flag=``)."""
+    found = []
     for i, arg in enumerate(command):
         if arg == flag and i + 1 < len(command):
-            return command[i + 1]
-        if arg.startswith(flag + "="):
-            return arg[len(flag) + 1 :]
-    return None
+            found.append((i + 1, "", command[i + 1]))
+        elif arg.startswith(flag + "="):
+            found.append((i, flag + "=", arg[len(flag) + 1 :]))
+    return found
+
+
+def flag_value(command: list[str], flag: str) -> str | None:
+    """The value of ``flag`` in ``command`` (``--flag V`` or ``--flag=V``), None if absent; the
+    last one when it is given twice, as argparse takes it."""
+    found = _flag_args(command, flag)
+    return found[-1][2] if found else None
 
 
 def _check_stdout_is_not(path: Path, what: str) -> None:
@@ -178,11 +188,8 @@ def committed_commands(cards: Path) -> list[tuple[str, list[str]]]:
 def rerooted(command: list[str], root: Path) -> list[str]:
     """``command`` with its ``--data`` value moved into ``root``, by its folder or file name, in place."""
     out = list(command)
-    for i, arg in enumerate(out):
-        if arg == "--data" and i + 1 < len(out):
-            out[i + 1] = str(root / Path(out[i + 1]).name)
-        elif arg.startswith("--data="):
-            out[i] = "--data=" + str(root / Path(arg[len("--data="):]).name)
+    for i, prefix, value in _flag_args(out, "--data"):
+        out[i] = prefix + str(root / Path(value).name)
     return out
 
 
