@@ -58,6 +58,18 @@ class ModelCard:
     metrics: dict[str, Any] = field(default_factory=dict)
     latency_ms: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def dataset_format(self) -> str | None:
+        """``dataset.format``: ``robot-dataset/1``, ``class-folders``, ``image-folders`` or
+        ``csv``; cards written before the key had one name read as well (``layout`` for place and
+        classifier, ``kind`` "robot-dataset" / "folder" for segment)."""
+        ds = self.dataset
+        if "format" in ds:
+            return ds["format"]
+        if "layout" in ds:
+            return ds["layout"]
+        return {"robot-dataset": "robot-dataset/1", "folder": "image-folders"}.get(ds.get("kind"))
+
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str) -> ModelCard:
         try:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from robot.errors import UsageError
-from robot.inference import ModelError, OnnxModel, read_card
+from robot.inference import ModelCard, ModelError, OnnxModel, read_card
 from robot.learn.common import count_parameters, export_onnx, finish_card, seed_everything
 from tests.session_double import CountingSession
 
@@ -208,3 +208,25 @@ def test_the_runtime_never_imports_torch() -> None:
         "sys.exit('torch' in sys.modules)"
     )
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
+
+
+@pytest.mark.parametrize(("dataset", "expected"), [
+    ({"format": "csv"}, "csv"),
+    ({"format": "class-folders", "layout": "robot-dataset/1"}, "class-folders"),
+    ({"layout": "class-folders"}, "class-folders"),          # place / classifier cards before `format`
+    ({"kind": "folder"}, "image-folders"),                   # segment cards before `format`
+    ({"kind": "robot-dataset"}, "robot-dataset/1"),
+    ({}, None),
+])
+def test_the_cards_dataset_format_reads_the_key_and_its_older_names(dataset: dict, expected: str | None) -> None:
+    card = ModelCard(name="m", task="classify", inputs=(), outputs=(), dataset=dataset)
+    assert card.dataset_format == expected
+
+
+def test_every_committed_card_names_its_dataset_format() -> None:
+    from robot.inference import MODELS_DIR
+
+    cards = sorted(MODELS_DIR.glob("*.json"))
+    assert cards
+    for path in cards:
+        assert "format" in read_card(path.with_suffix(".onnx")).dataset, path

@@ -147,7 +147,7 @@ def test_training_writes_a_checked_model_and_its_card(trained: tuple[Path, Path,
     assert card.preprocess["normalise"] == "image"
     assert card.training["onnx_parity_max_abs"] <= 1e-4
     assert card.training["optimizer"] == "Adam" and card.training["lr"] == 5e-4
-    assert card.dataset["layout"] == "robot-dataset/1" and card.dataset["frames"] == {"train": 24, "val": 8, "test": 12}
+    assert card.dataset["format"] == "robot-dataset/1" and card.dataset["frames"] == {"train": 24, "val": 8, "test": 12}
     assert card.latency_ms["threads_1"]["median"] > 0 and card.latency_ms["pi4_factor"] == 10.0
     assert card.parameters > 1_000_000
     assert card.metrics == metrics and metrics["split"] == "test" and metrics["frames"] == 12
@@ -277,7 +277,7 @@ def test_class_folders_train_on_part_and_eval_scores_the_held_out_part(tmp_path:
                                      "--geometric"))
     card = read_card(out)
     assert "rotation" in card.training["augment"] and "flip" in card.training["augment"]
-    assert card.dataset["layout"] == "class-folders" and card.dataset["images"] == {"corridor": 10, "office": 10}
+    assert card.dataset["format"] == "class-folders" and card.dataset["images"] == {"corridor": 10, "office": 10}
     assert card.dataset["frames"] == {"train": 16, "held-out": 4}
     assert card.inputs[0].shape == ("batch", 3, 32, 32)
     assert metrics["split"] == "held-out" and metrics["frames"] == 4

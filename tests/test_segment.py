@@ -217,7 +217,7 @@ def test_train_on_a_folder_and_eval_scores_the_same_held_out_images(tmp_path: Pa
                    "4,8", "--epochs", "1", "--batch-size", "4")
     )
     card = read_card(out)
-    assert card.classes == ("other", "road") and card.dataset["kind"] == "folder"
+    assert card.classes == ("other", "road") and card.dataset["format"] == "image-folders"
     assert len(card.dataset["test"]) == 3 and metrics["baseline_iou"] is None and "roi" not in metrics
     result = evaluate(argparse.Namespace(data=root, model=out, json=True))
     assert result["frames"] == 3 and result["iou"] == metrics["iou"]

@@ -86,6 +86,7 @@ def score_pairs(model: OnnxModel, data: SegmentData, pairs: list[Pair], *, batch
     import cv2
 
     from robot.config import Config
+    from robot.learn.dataset import FORMAT
     from robot.learn.segment import IGNORE, read_pair
     from robot.perception.path import ColourPathFollower
     from robot.perception.segment import (
@@ -111,7 +112,7 @@ def score_pairs(model: OnnxModel, data: SegmentData, pairs: list[Pair], *, batch
     correct = counted = 0
     model_ms: list[float] = []
     follower_ms: list[float] = []
-    baseline = data.kind == "robot-dataset"
+    baseline = data.format == FORMAT
     follower = colour = None
     for start in range(0, len(pairs), batch):
         chunk = [read_pair(p, data.lut) for p in pairs[start : start + batch]]
@@ -172,7 +173,7 @@ def score_pairs(model: OnnxModel, data: SegmentData, pairs: list[Pair], *, batch
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     """``robot eval segment --data DIR [--model FILE]``: score the test split."""
     from robot.inference import MODELS_DIR, OnnxModel
-    from robot.learn.segment import open_segment_data
+    from robot.learn.segment import FOLDERS, open_segment_data
 
     if args.data is None:
         raise UsageError("`robot eval segment` needs --data DIR (a robot dataset, or the image folder the model was trained on)")
@@ -183,7 +184,7 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     data = open_segment_data(
         args.data, label_map=label_map, path_class=model.card.preprocess.get("path_class"),
         image_dir=ds.get("image_dir"), label_dir=ds.get("label_dir"),
-        test_names=list(ds["test"]) if "test" in ds and ds.get("kind") == "folder" else None,
+        test_names=list(ds["test"]) if "test" in ds and model.card.dataset_format == FOLDERS else None,
     )
     result = score_pairs(model, data, data.splits["test"])
     result["model"] = str(path)

@@ -214,7 +214,7 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
             if not len(part):
                 raise UsageError(f"--data {root}: the {name} split gives no crops (--min-box {args.min_box}, --min-pixels {args.min_pixels}, --min-visible {args.min_visible})")
         dataset = {
-            "layout": "robot-dataset/1",
+            "format": "robot-dataset/1",
             "path": str(root),
             "hash": meta.get("hash"),
             "worlds": meta.get("splits", {}),
@@ -228,7 +228,7 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
     folder = open_class_folder(root)
     kept, held = stratified_split(folder.labels, args.holdout, args.seed)
     dataset = {
-        "layout": "class-folders",
+        "format": "class-folders",
         "path": str(root),
         "hash": folder.hash(),
         "images": folder.counts(),

@@ -146,7 +146,7 @@ def scored_selection(folder: ClassFolder, card: Any, data: Path, model_path: Pat
     if unknown:
         raise UsageError(f"--data {data}: class folder(s) {unknown} are not classes of {model_path} ({list(card.classes)})")
     indices, split = np.arange(len(folder.labels)), "all"
-    if card.dataset.get("layout") == "class-folders" and card.dataset.get("hash") == folder.hash():
+    if card.dataset_format == "class-folders" and card.dataset.get("hash") == folder.hash():
         _, indices = stratified_split(folder.labels, float(card.dataset["holdout"]), int(card.dataset["holdout_seed"]))
         split = "held-out"
     return indices, split, np.asarray([card.classes.index(c) for c in folder.classes], np.int64)

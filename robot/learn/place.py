@@ -196,7 +196,7 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
             if not len(part):
                 raise UsageError(f"--data {root}: the {name} split has no frames")
         dataset = {
-            "layout": "robot-dataset/1",
+            "format": "robot-dataset/1",
             "path": str(root),
             "hash": meta.get("hash"),
             "worlds": meta.get("splits", {}),
@@ -210,7 +210,7 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
     folder = open_class_folder(root)
     kept, held = stratified_split(folder.labels, holdout, seed)
     dataset = {
-        "layout": "class-folders",
+        "format": "class-folders",
         "path": str(root),
         "hash": folder.hash(),
         "images": folder.counts(),

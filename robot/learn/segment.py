@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from robot.errors import UsageError
+from robot.learn.dataset import FORMAT
 
 #: classes of a model trained on a robot dataset, and the label names that form them: the
 #: floor, the tape (the path to follow), walls, and every obstacle class of the dataset (its
@@ -38,6 +39,8 @@ from robot.errors import UsageError
 #: appearance cue (docs/detection.md); the rest (background, the robot) is "other"
 ROBOT_CLASSES: tuple[str, ...] = ("other", "floor", "path", "wall", "obstacle")
 ROBOT_LABELS: dict[str, str] = {"floor": "floor", "tape": "path", "wall": "wall"}
+#: the card's ``dataset.format`` for a plain folder of images and label PNGs
+FOLDERS = "image-folders"
 #: label value for pixels left out of the loss and the scores
 IGNORE = 255
 #: image file suffixes read from a folder
@@ -127,7 +130,8 @@ class SegmentData:
     """A segmentation data source: classes, the label-id lookup, the split pairs."""
 
     root: Path
-    kind: str  # "robot-dataset" or "folder"
+    #: the card's ``dataset.format``: ``FOLDERS`` or robot.learn.dataset.FORMAT
+    format: str
     classes: tuple[str, ...]
     path_class: str
     #: label id -> class index (IGNORE: left out)
@@ -145,7 +149,7 @@ class SegmentData:
         """What the card records about the data (enough for ``robot eval segment`` to re-open it)."""
         return {
             "path": str(self.root),
-            "kind": self.kind,
+            "format": self.format,
             "hash": self.hash,
             "label_map": {str(k): v for k, v in sorted(self.label_map.items())},
             "frames": {split: len(pairs) for split, pairs in self.splits.items()},
@@ -231,7 +235,7 @@ def _open_robot_dataset(root: Path, label_map: dict[int, str] | None, path_class
             f"{ {k: len(v) for k, v in splits.items()} }"
         )
     return SegmentData(
-        root=root, kind="robot-dataset", classes=classes, path_class=_path_class(path_class, classes),
+        root=root, format=FORMAT, classes=classes, path_class=_path_class(path_class, classes),
         lut=_lut(label_map, classes), splits=splits, label_map=label_map,
         hash=str(ds.meta.get("hash") or index_hash(root)),
         info={"splits": ds.splits, "camera": ds.meta.get("camera", {})},
@@ -286,7 +290,7 @@ def _open_folder(
         held = {pairs[i].name for i in order[:n_test]}
     classes = _classes(label_map)
     return SegmentData(
-        root=root, kind="folder", classes=classes, path_class=_path_class(path_class, classes),
+        root=root, format=FOLDERS, classes=classes, path_class=_path_class(path_class, classes),
         lut=_lut(label_map, classes),
         splits={"train": [p for p in pairs if p.name not in held], "val": [], "test": [p for p in pairs if p.name in held]},
         label_map=label_map, hash=files_hash([p.image for p in pairs] + [p.label for p in pairs]),
