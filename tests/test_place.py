@@ -267,15 +267,20 @@ def test_a_model_of_another_task_is_refused(trained: tuple[Path, Path, dict], tm
         PlaceClassifier(OnnxModel(copy))
 
 
-def test_class_folders_train_on_part_and_eval_scores_the_held_out_part(tmp_path: Path) -> None:
+def test_class_folders_train_on_part_and_eval_scores_the_held_out_part(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from robot.eval import place as place_eval
     from robot.learn import place
 
     data = write_class_folders(tmp_path / "rooms")
     out = tmp_path / "real" / "place.onnx"
-    metrics = place.train(train_args("place", data, out, "--epochs", "2", "--holdout", "0.2", "--size", "32x32",
+    # no --epochs: 16 training images at batch 8 are 2 steps an epoch, so 20 steps take 10 epochs
+    monkeypatch.setattr(place, "MIN_STEPS", 20)
+    metrics = place.train(train_args("place", data, out, "--batch-size", "8", "--holdout", "0.2", "--size", "32x32",
                                      "--geometric"))
     card = read_card(out)
+    assert card.training["epochs"] == 10 and len(card.training["history"]) == 10
     assert "rotation" in card.training["augment"] and "flip" in card.training["augment"]
     assert card.dataset["format"] == "class-folders" and card.dataset["images"] == {"corridor": 10, "office": 10}
     assert card.dataset["frames"] == {"train": 16, "held-out": 4}
@@ -583,3 +588,14 @@ def test_eval_config_is_refused_where_it_does_nothing(capsys: pytest.CaptureFixt
     assert "`--config` applies to `robot eval place --world NAME` only" in capsys.readouterr().err
     assert main(["eval", "place", "--config", str(cfg)]) == 2
     assert "without --world" in capsys.readouterr().err
+
+
+def test_without_epochs_a_small_training_set_gets_enough_optimiser_steps() -> None:
+    from robot.learn.place import DEFAULT_EPOCHS, MIN_STEPS, default_epochs
+
+    assert default_epochs(59500, 64) == DEFAULT_EPOCHS == 8  # the shipped recipe: 930 steps an epoch
+    assert default_epochs(480, 64) == 80  # a folder of 480 photos: 8 steps an epoch
+    assert default_epochs(20, 64) == MIN_STEPS  # one step an epoch
+    for images in (1, 7, 64, 65, 500, 5000, 100000):
+        epochs = default_epochs(images, 64)
+        assert epochs >= DEFAULT_EPOCHS and epochs * -(-images // 64) >= MIN_STEPS

@@ -81,6 +81,12 @@ def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> 
 
         assert shipped["progressive"] == default_progressive(parse_size(shipped["size"]), shipped["epochs"])
         differ.pop("progressive", None)
+    if name == "place":  # --epochs not given means the recipe's 8, or more on a small training set
+        from robot.learn.place import default_epochs
+
+        frames = read_card(MODELS_DIR / "place.onnx").dataset["frames"]["train"]
+        assert shipped["epochs"] == default_epochs(frames, shipped["batch_size"])
+        differ.pop("epochs", None)
     assert differ == {}
 
 

@@ -17,7 +17,8 @@ Data (``--data``):
   on the ``train`` split, keeps the epoch with the best ``val`` accuracy, reports the ``test``
   split (held-out worlds, or held-out visits);
 * one folder per class of real images: holds out ``--holdout`` of each class (seeded,
-  stratified), trains on the rest for ``--epochs``, reports the held-out part.
+  stratified), trains on the rest for ``--epochs`` (by default enough epochs for
+  :data:`MIN_STEPS` optimiser steps), reports the held-out part.
 
 The module imports no PyTorch at import time (``robot eval place`` uses its loaders).
 """
@@ -25,6 +26,7 @@ The module imports no PyTorch at import time (``robot eval place`` uses its load
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,6 +48,11 @@ from robot.perception.place import FULL_FRAME, place_input, shrink
 
 #: (W, H) of the committed model's input: 3/20 of the 320x240 camera frame
 DEFAULT_SIZE = (48, 36)
+#: the committed model's epochs (over sim-v6's 59 500 training frames: 930 steps each)
+DEFAULT_EPOCHS = 8
+#: without ``--epochs``, a smaller training set gets as many epochs as make this many optimiser
+#: steps (a folder of 480 photos at batch 64: 8 steps an epoch, 80 epochs; docs/models.md)
+MIN_STEPS = 640
 #: a rendered frame record's keys a class can come from: the room kind, or the room itself
 LABEL_KEYS: tuple[str, ...] = ("place", "room")
 #: light level (x nominal, ``lighting.level`` of a frame record) bins for the per-lighting figures
@@ -76,14 +83,21 @@ def _rows(text: str) -> tuple[float, float]:
     return top, bottom
 
 
+def default_epochs(images: int, batch_size: int) -> int:
+    """The epochs when ``--epochs`` is not given: :data:`DEFAULT_EPOCHS`, or more where
+    ``images`` at ``batch_size`` make fewer than :data:`MIN_STEPS` steps in that many."""
+    return max(DEFAULT_EPOCHS, math.ceil(MIN_STEPS / math.ceil(images / batch_size)))
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=_size, default=DEFAULT_SIZE, help="input WxH (default 48x36)")
     p.add_argument("--rows", type=_rows, default=FULL_FRAME,
                    help="the band of the frame the model sees, TOP:BOTTOM as fractions of the height "
                         "(default 0:1, the whole frame; 0.5:1 the lower half, the floor nearest the robot)")
-    p.add_argument("--epochs", type=int, default=8,
-                   help="passes over the training images (default 8, the shipped recipe's over 59500 frames; "
-                        "a folder of a few hundred images needs 40 or more)")
+    p.add_argument("--epochs", type=int, default=None,
+                   help=f"passes over the training images (default {DEFAULT_EPOCHS}, the shipped recipe's over 59500 "
+                        f"frames, or as many as make {MIN_STEPS} optimiser steps on a smaller training set: 80 over "
+                        "480 photos)")
     p.add_argument("--batch-size", type=int, default=64, help="default 64")
     p.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (default 0.0005, paper 000)")
     p.add_argument("--every", type=int, default=1, help="rendered data: use every Nth training frame (default 1)")
@@ -258,7 +272,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     torch = require_torch()
     seed_everything(args.seed, args.threads)
-    if args.epochs < 1 or args.batch_size < 1 or args.every < 1 or not args.lr > 0:
+    if (args.epochs is not None and args.epochs < 1) or args.batch_size < 1 or args.every < 1 or not args.lr > 0:
         raise UsageError(
             f"--epochs, --batch-size and --every must be >= 1 and --lr > 0; got {args.epochs}, {args.batch_size}, "
             f"{args.every}, {args.lr}"
@@ -268,6 +282,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every, key=args.classes,
                            rows=rows)
     train_part = data.splits["train"]
+    epochs = args.epochs if args.epochs is not None else default_epochs(len(train_part), args.batch_size)
     # the frames stay uint8 (a view, NCHW) and each batch is made float in `prepare`, as the
     # classifier's crops
     raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2)
@@ -300,7 +315,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     model = build_model(len(data.classes))
     fitted = fit_image_classifier(
-        torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=args.epochs,
+        torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed, prepare=prepare,
         val_x=torch.from_numpy(place_input(list(val.images), preprocess)) if val is not None else None,
         val_labels=val.labels if val is not None else None, tag="place",
