@@ -167,3 +167,53 @@ def test_train_all_refuses_a_dataset_that_is_not_the_cards(
     assert main([*base, "--any-data"]) == 0
     regenerated = json.loads((again / "classifier.json").read_text())
     assert regenerated["dataset"]["hash"] == found
+
+
+def test_train_all_checks_the_hash_of_real_data_folders_and_csv_files_too(tmp_path: Path) -> None:
+    """A class folder, a folder of images and label PNGs and a CSV of boxes are hashed the way
+    their trainer hashed them for the card: unchanged passes, one file more is refused naming
+    both hashes, ``--any-data`` lets it through."""
+    import cv2
+    import numpy as np
+
+    from robot.commands.train import DataNeed, check_data, current_hash
+    from robot.errors import UsageError
+    from robot.learn.common import files_hash
+    from robot.learn.folders import open_class_folder
+    from robot.learn.segment import open_segment_data
+    from tests.test_place import write_class_folders
+
+    rooms = write_class_folders(tmp_path / "rooms", per_class=3)
+    pairs = tmp_path / "camvid"
+    for sub in ("images", "labels"):
+        (pairs / sub).mkdir(parents=True)
+    for k in range(3):
+        cv2.imwrite(str(pairs / "images" / f"{k}.png"), np.full((24, 32, 3), 40 * k, np.uint8))
+        cv2.imwrite(str(pairs / "labels" / f"{k}.png"), np.full((24, 32), 3, np.uint8))
+    boxes = tmp_path / "boxes.csv"
+    boxes.write_text("x0,y0,x1,y1,image_w,image_h,floor_x_m,floor_y_m\n10,20,30,40,320,240,1.5,0.2\n")
+    segment_card = {"format": "image-folders", "label_map": {"3": "road"}, "image_dir": "images", "label_dir": "labels"}
+    cases = [
+        (rooms, {"format": "class-folders", "hash": open_class_folder(rooms).hash()}),
+        (pairs, {**segment_card, "hash": open_segment_data(pairs, label_map={3: "road"}).hash}),
+        (boxes, {"format": "csv", "hash": files_hash([boxes])}),
+    ]
+    for path, dataset in cases:
+        need = DataNeed(path, tmp_path / "m.json", dataset["hash"], None, dataset=dataset)
+        assert current_hash(need) == dataset["hash"]
+        check_data(need, any_data=False)
+    # one file more in each
+    cv2.imwrite(str(rooms / "office" / "new.jpg"), np.zeros((8, 8, 3), np.uint8))
+    for sub in ("images", "labels"):
+        cv2.imwrite(str(pairs / sub / "new.png"), np.zeros((24, 32, 3 if sub == "images" else 1), np.uint8))
+    boxes.write_text(boxes.read_text() + "50,60,70,80,320,240,2.5,-0.1\n")
+    for path, dataset in cases:
+        need = DataNeed(path, tmp_path / "m.json", dataset["hash"], None, dataset=dataset)
+        found = current_hash(need)
+        assert found is not None and found != dataset["hash"]
+        with pytest.raises(UsageError, match=f"the dataset's hash is {found}, not the {dataset['hash']} that "
+                                             f"{tmp_path / 'm.json'}.*--any-data"):
+            check_data(need, any_data=False)
+        check_data(need, any_data=True)
+    # a card that names no format it knows: nothing to compare
+    assert current_hash(DataNeed(rooms, tmp_path / "m.json", "x", None, dataset={"format": "mine"})) is None

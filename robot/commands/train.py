@@ -18,8 +18,9 @@ import argparse
 import importlib
 import json
 import shlex
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 #: the models, in the order ``robot train all`` trains them
 MODELS: tuple[str, ...] = ("place", "classifier", "segment", "position", "detector")
@@ -201,6 +202,8 @@ class DataNeed:
     card: Path
     expected_hash: str | None
     render: list[str] | None
+    #: the card's ``dataset`` (its format says how to hash what is at ``path`` now)
+    dataset: dict[str, Any] = field(default_factory=dict)
     #: a render that stopped half-way is there (split folders, no dataset.json)
     unfinished: bool = False
 
@@ -220,21 +223,46 @@ def data_needs(cards: Path, plan: list[tuple[str, list[str]]]) -> list[DataNeed]
         data = flag_value(argv, "--data")
         if data is None or Path(data) in needs:
             continue
-        card = read_card(cards / f"{model}.onnx").dataset
-        render = card.get("command")
+        card = read_card(cards / f"{model}.onnx")
+        dataset = {**card.dataset, "format": card.dataset_format}
+        render = dataset.get("command")
         valid = isinstance(render, list) and render[:1] == ["dataset"] and all(isinstance(a, str) for a in render)
         needs[Path(data)] = DataNeed(Path(data), (cards / f"{model}.onnx").with_suffix(".json"),
-                                     card.get("hash") if isinstance(card.get("hash"), str) else None,
-                                     render if valid else None, unfinished(Path(data)))
+                                     dataset.get("hash") if isinstance(dataset.get("hash"), str) else None,
+                                     render if valid else None, unfinished=unfinished(Path(data)), dataset=dataset)
     return list(needs.values())
 
 
-def check_data(need: DataNeed, *, any_data: bool) -> None:
-    """Refuse a rendered dataset whose hash is not the one ``need.card`` was trained on."""
-    from robot.errors import UsageError
+def current_hash(need: DataNeed) -> str | None:
+    """The hash of what is at ``need.path`` now, computed as the trainer that wrote ``need.card``
+    did for its dataset's format: a rendered dataset's own, SHA-256 over a class folder's images,
+    over a segmentation folder's image and label pairs, or over a CSV file; None for a format
+    the card does not name."""
+    from robot.learn.common import files_hash
     from robot.learn.dataset import dataset_hash
+    from robot.learn.folders import is_rendered_dataset, open_class_folder
 
-    found = dataset_hash(need.path)
+    fmt = need.dataset.get("format")
+    if is_rendered_dataset(need.path):
+        return dataset_hash(need.path)
+    if fmt == "class-folders":
+        return open_class_folder(need.path).hash()
+    if fmt == "csv" and need.path.is_file():
+        return files_hash([need.path])
+    if fmt == "image-folders":
+        from robot.learn.segment import open_segment_data
+
+        label_map = {int(k): str(v) for k, v in need.dataset.get("label_map", {}).items()}
+        return open_segment_data(need.path, label_map=label_map or None, image_dir=need.dataset.get("image_dir"),
+                                 label_dir=need.dataset.get("label_dir")).hash
+    return None
+
+
+def check_data(need: DataNeed, *, any_data: bool) -> None:
+    """Refuse a dataset whose hash is not the one ``need.card`` was trained on."""
+    from robot.errors import UsageError
+
+    found = current_hash(need)
     if found is None or need.expected_hash is None or found == need.expected_hash or any_data:
         return
     fix = (f"render the card's own with `robot {' '.join(shlex.quote(a) for a in need.render)} --out "
