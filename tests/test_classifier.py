@@ -148,9 +148,9 @@ def test_crop_box_is_square_around_the_box_and_repeats_borders() -> None:
         crop_box(image, (5, 5, 5, 9), margin=0.1, size=32)
 
 
-def test_class_folders_of_crops(tmp_path: Path) -> None:
+def test_class_folders_of_crops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from robot.eval import classifier as classifier_eval
-    from robot.learn import classifier
+    from robot.learn import classifier, folders
 
     rng = np.random.default_rng(0)
     for name, colour in (("cup", (230, 30, 30)), ("shoe", (30, 30, 230))):
@@ -160,8 +160,12 @@ def test_class_folders_of_crops(tmp_path: Path) -> None:
             image = np.clip(np.asarray(colour, np.float32) + rng.normal(0, 10, (h, w, 3)), 0, 255).astype(np.uint8)
             cv2.imwrite(str(tmp_path / "crops" / name / f"{k}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     out = tmp_path / "mine.onnx"
-    metrics = classifier.train(train_args("classifier", tmp_path / "crops", out, "--epochs", "2", "--holdout", "0.25", "--size", "40"))
+    # no --epochs: 12 crops at batch 4 are 3 steps an epoch, so 66 steps take 22 epochs (the recipe's 20 would do 60)
+    monkeypatch.setattr(folders, "MIN_STEPS", 66)
+    metrics = classifier.train(train_args("classifier", tmp_path / "crops", out, "--batch-size", "4", "--holdout", "0.25",
+                                          "--size", "40"))
     card = read_card(out)
+    assert card.training["epochs"] == 22
     assert card.classes == ("cup", "shoe") and card.dataset["crops"] == {"train": 12, "held-out": 4}
     # LeNet-5's layers on 40x40 crops: 36 -> 18 -> 14 -> 7, so 16 x 7 x 7 into the first dense layer
     assert card.inputs[0].shape == ("batch", 3, 40, 40) and card.preprocess["size"] == [40, 40]

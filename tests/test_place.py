@@ -271,12 +271,12 @@ def test_class_folders_train_on_part_and_eval_scores_the_held_out_part(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from robot.eval import place as place_eval
-    from robot.learn import place
+    from robot.learn import folders, place
 
     data = write_class_folders(tmp_path / "rooms")
     out = tmp_path / "real" / "place.onnx"
     # no --epochs: 16 training images at batch 8 are 2 steps an epoch, so 20 steps take 10 epochs
-    monkeypatch.setattr(place, "MIN_STEPS", 20)
+    monkeypatch.setattr(folders, "MIN_STEPS", 20)
     metrics = place.train(train_args("place", data, out, "--batch-size", "8", "--holdout", "0.2", "--size", "32x32",
                                      "--geometric"))
     card = read_card(out)
@@ -591,11 +591,14 @@ def test_eval_config_is_refused_where_it_does_nothing(capsys: pytest.CaptureFixt
 
 
 def test_without_epochs_a_small_training_set_gets_enough_optimiser_steps() -> None:
-    from robot.learn.place import DEFAULT_EPOCHS, MIN_STEPS, default_epochs
+    from robot.learn import classifier, place
+    from robot.learn.folders import MIN_STEPS, default_epochs
 
-    assert default_epochs(59500, 64) == DEFAULT_EPOCHS == 8  # the shipped recipe: 930 steps an epoch
-    assert default_epochs(480, 64) == 80  # a folder of 480 photos: 8 steps an epoch
-    assert default_epochs(20, 64) == MIN_STEPS  # one step an epoch
+    assert default_epochs(59500, 64, place.DEFAULT_EPOCHS) == 8  # place's recipe: 930 steps an epoch
+    assert default_epochs(480, 64, place.DEFAULT_EPOCHS) == 80  # a folder of 480 photos: 8 steps an epoch
+    assert default_epochs(241442, 128, classifier.DEFAULT_EPOCHS) == 20  # the classifier's recipe
+    assert default_epochs(400, 128, classifier.DEFAULT_EPOCHS) == 160  # 400 crops: 4 steps an epoch
+    assert default_epochs(20, 64, 8) == MIN_STEPS  # one step an epoch
     for images in (1, 7, 64, 65, 500, 5000, 100000):
-        epochs = default_epochs(images, 64)
-        assert epochs >= DEFAULT_EPOCHS and epochs * -(-images // 64) >= MIN_STEPS
+        epochs = default_epochs(images, 64, 8)
+        assert epochs >= 8 and epochs * -(-images // 64) >= MIN_STEPS

@@ -81,11 +81,15 @@ def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> 
 
         assert shipped["progressive"] == default_progressive(parse_size(shipped["size"]), shipped["epochs"])
         differ.pop("progressive", None)
-    if name == "place":  # --epochs not given means the recipe's 8, or more on a small training set
-        from robot.learn.place import default_epochs
+    if name in ("place", "classifier"):  # --epochs not given: the recipe's, or more on a small training set
+        import importlib
 
-        frames = read_card(MODELS_DIR / "place.onnx").dataset["frames"]["train"]
-        assert shipped["epochs"] == default_epochs(frames, shipped["batch_size"])
+        from robot.learn.folders import default_epochs
+
+        dataset = read_card(MODELS_DIR / f"{name}.onnx").dataset
+        images = dataset["frames"]["train"] if name == "place" else sum(dataset["crops"]["train"].values())
+        recipe = importlib.import_module(f"robot.learn.{name}").DEFAULT_EPOCHS
+        assert shipped["epochs"] in (None, default_epochs(images, shipped["batch_size"], recipe))
         differ.pop("epochs", None)
     assert differ == {}
 

@@ -37,7 +37,9 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.learn.folders import (
+    MIN_STEPS,
     ClassFolder,
+    default_epochs,
     frame_image,
     is_rendered_dataset,
     open_class_folder,
@@ -58,7 +60,10 @@ BACKGROUND_MAX_OBSTACLE = 0.02
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS, help=f"passes over the training crops (default {DEFAULT_EPOCHS})")
+    p.add_argument("--epochs", type=int, default=None,
+                   help=f"passes over the training crops (default {DEFAULT_EPOCHS}, the shipped recipe's over 241 000 "
+                        f"crops, or as many as make {MIN_STEPS} optimiser steps on a smaller training set: 160 "
+                        "over 400 crops)")
     p.add_argument("--batch-size", type=int, default=128, help="default 128")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 0.001)")
     p.add_argument("--size", type=int, default=DEFAULT_SIZE,
@@ -274,13 +279,14 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     torch = require_torch()
     seed_everything(args.seed, args.threads)
-    if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0 or not 0 <= args.margin <= 1 or args.background < 0 or args.size < 16:
+    if (args.epochs is not None and args.epochs < 1) or args.batch_size < 1 or not args.lr > 0 or not 0 <= args.margin <= 1 or args.background < 0 or args.size < 16:
         raise UsageError(
             "--epochs and --batch-size must be >= 1, --lr > 0, --margin in [0, 1], --background >= 0, --size >= 16; got "
             f"{args.epochs}, {args.batch_size}, {args.lr}, {args.margin}, {args.background}, {args.size}"
         )
     data = load_crop_data(args.data, args)
     train_part = data.splits["train"]
+    epochs = args.epochs if args.epochs is not None else default_epochs(len(train_part), args.batch_size, DEFAULT_EPOCHS)
     # the crops stay uint8 (a view, NCHW) and each batch is made float in `prepare`: a float copy
     # of every crop is 4 bytes a value (sim-v6's 280 k crops at 64 px: 14 GB)
     raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2)
@@ -300,7 +306,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     m, s = mean.view(1, 3, 1, 1), std.view(1, 3, 1, 1)
     model = build_model(len(data.classes), args.size)
     fitted = fit_image_classifier(
-        torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=args.epochs,
+        torch, model, raw, torch.from_numpy(train_part.labels), classes=data.classes, epochs=epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         prepare=lambda x, generator: (flip_and_gain(torch, x.float() / 255.0, generator) - m) / s,
         val_x=torch.from_numpy(classifier_input(list(val.images), preprocess)) if val is not None else None,

@@ -15,6 +15,7 @@ again. This module reads no PyTorch (``robot eval`` uses it too).
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,15 @@ from robot.errors import UsageError
 
 IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
 DATASET_FORMAT = "robot-dataset/1"
+#: without ``--epochs``, ``place`` and ``classifier`` train a small training set (a class folder)
+#: for as many epochs as make this many optimiser steps (docs/models.md: 480 photos, 400 crops)
+MIN_STEPS = 640
+
+
+def default_epochs(images: int, batch_size: int, recipe: int) -> int:
+    """The epochs when ``--epochs`` is not given: the shipped ``recipe``'s, or more where
+    ``images`` at ``batch_size`` make fewer than :data:`MIN_STEPS` steps in that many."""
+    return max(recipe, math.ceil(MIN_STEPS / math.ceil(images / batch_size)))
 
 
 def read_meta(root: Path) -> dict[str, Any]:

@@ -18,7 +18,7 @@ Data (``--data``):
   split (held-out worlds, or held-out visits);
 * one folder per class of real images: holds out ``--holdout`` of each class (seeded,
   stratified), trains on the rest for ``--epochs`` (by default enough epochs for
-  :data:`MIN_STEPS` optimiser steps), reports the held-out part.
+  ``folders.MIN_STEPS`` optimiser steps), reports the held-out part.
 
 The module imports no PyTorch at import time (``robot eval place`` uses its loaders).
 """
@@ -26,7 +26,6 @@ The module imports no PyTorch at import time (``robot eval place`` uses its load
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,9 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.learn.folders import (
+    MIN_STEPS,
     ClassFolder,
+    default_epochs,
     frame_image,
     is_rendered_dataset,
     open_class_folder,
@@ -48,11 +49,9 @@ from robot.perception.place import FULL_FRAME, place_input, shrink
 
 #: (W, H) of the committed model's input: 3/20 of the 320x240 camera frame
 DEFAULT_SIZE = (48, 36)
-#: the committed model's epochs (over sim-v6's 59 500 training frames: 930 steps each)
+#: the committed model's epochs (over sim-v6's 59 500 training frames: 930 steps each); without
+#: ``--epochs`` a smaller training set gets more (``folders.default_epochs``: 80 for 480 photos)
 DEFAULT_EPOCHS = 8
-#: without ``--epochs``, a smaller training set gets as many epochs as make this many optimiser
-#: steps (a folder of 480 photos at batch 64: 8 steps an epoch, 80 epochs; docs/models.md)
-MIN_STEPS = 640
 #: a rendered frame record's keys a class can come from: the room kind, or the room itself
 LABEL_KEYS: tuple[str, ...] = ("place", "room")
 #: light level (x nominal, ``lighting.level`` of a frame record) bins for the per-lighting figures
@@ -81,12 +80,6 @@ def _rows(text: str) -> tuple[float, float]:
     if not 0.0 <= top < bottom <= 1.0:
         raise argparse.ArgumentTypeError(f"--rows needs 0 <= TOP < BOTTOM <= 1; got {text!r}")
     return top, bottom
-
-
-def default_epochs(images: int, batch_size: int) -> int:
-    """The epochs when ``--epochs`` is not given: :data:`DEFAULT_EPOCHS`, or more where
-    ``images`` at ``batch_size`` make fewer than :data:`MIN_STEPS` steps in that many."""
-    return max(DEFAULT_EPOCHS, math.ceil(MIN_STEPS / math.ceil(images / batch_size)))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -282,7 +275,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     data = load_place_data(args.data, size, holdout=args.holdout, seed=args.seed, every=args.every, key=args.classes,
                            rows=rows)
     train_part = data.splits["train"]
-    epochs = args.epochs if args.epochs is not None else default_epochs(len(train_part), args.batch_size)
+    epochs = args.epochs if args.epochs is not None else default_epochs(len(train_part), args.batch_size, DEFAULT_EPOCHS)
     # the frames stay uint8 (a view, NCHW) and each batch is made float in `prepare`, as the
     # classifier's crops
     raw = torch.from_numpy(train_part.images).permute(0, 3, 1, 2)
