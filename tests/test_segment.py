@@ -209,14 +209,22 @@ def test_train_exports_checked_onnx_with_card_and_eval_reproduces_its_figures(tm
     assert "path IoU (path, eq 28)" in text and "colour baseline" in text
 
 
-def test_train_on_a_folder_and_eval_scores_the_same_held_out_images(tmp_path: Path) -> None:
+def test_train_on_a_folder_and_eval_scores_the_same_held_out_images(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from robot.learn import folders
+
     root = write_folder(tmp_path / "real")
     out = tmp_path / "real.onnx"
+    # no --epochs: the folder's training images at batch 4 make too few steps in the recipe's 10 epochs
+    monkeypatch.setattr(folders, "MIN_STEPS", 100)
     metrics = learn.train(
         train_args(root, out, "--label-map", "7=road", "--label-map", "11=ignore", "--size", "48x32", "--widths",
-                   "4,8", "--epochs", "1", "--batch-size", "4")
+                   "4,8", "--batch-size", "4")
     )
     card = read_card(out)
+    steps = -(-card.training["train_frames"] // 4)
+    assert card.training["epochs"] == max(10, -(-100 // steps)) > 10 and len(card.training["history"]) == card.training["epochs"]
     assert card.classes == ("other", "road") and card.dataset["format"] == "image-folders"
     assert len(card.dataset["test"]) == 3 and metrics["baseline_iou"] is None and "roi" not in metrics
     result = evaluate(argparse.Namespace(data=root, model=out, json=True))

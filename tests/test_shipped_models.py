@@ -81,13 +81,13 @@ def test_robot_train_defaults_are_the_recipe_of_the_shipped_model(name: str) -> 
 
         assert shipped["progressive"] == default_progressive(parse_size(shipped["size"]), shipped["epochs"])
         differ.pop("progressive", None)
-    if name in ("place", "classifier"):  # --epochs not given: the recipe's, or more on a small training set
+    if name in ("place", "classifier", "segment"):  # --epochs not given: the recipe's, or more on a small training set
         import importlib
 
         from robot.learn.folders import default_epochs
 
         dataset = read_card(MODELS_DIR / f"{name}.onnx").dataset
-        images = dataset["frames"]["train"] if name == "place" else sum(dataset["crops"]["train"].values())
+        images = sum(dataset["crops"]["train"].values()) if name == "classifier" else dataset["frames"]["train"]
         recipe = importlib.import_module(f"robot.learn.{name}").DEFAULT_EPOCHS
         assert shipped["epochs"] in (None, default_epochs(images, shipped["batch_size"], recipe))
         differ.pop("epochs", None)

@@ -32,6 +32,7 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.learn.dataset import FORMAT
+from robot.learn.folders import MIN_STEPS, default_epochs
 
 #: classes of a model trained on a robot dataset, and the label names that form them: the
 #: floor, the tape (the path to follow), walls, and every obstacle class of the dataset (its
@@ -39,6 +40,9 @@ from robot.learn.dataset import FORMAT
 #: appearance cue (docs/detection.md); the rest (background, the robot) is "other"
 ROBOT_CLASSES: tuple[str, ...] = ("other", "floor", "path", "wall", "obstacle")
 ROBOT_LABELS: dict[str, str] = {"floor": "floor", "tape": "path", "wall": "wall"}
+#: the shipped model's epochs (over sim-v4's 23 000 training frames: 1 438 steps each); without
+#: ``--epochs`` a smaller training set gets more (``folders.default_epochs``)
+DEFAULT_EPOCHS = 10
 #: the card's ``dataset.format`` for a plain folder of images and label PNGs
 FOLDERS = "image-folders"
 #: label value for pixels left out of the loss and the scores
@@ -66,7 +70,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # the defaults of --size and --epochs are the shipped model's recipe (models/segment.json, training.command)
     p.add_argument("--size", default="160x120", help="network input WxH, multiples of 8 (default 160x120)")
     p.add_argument("--widths", default="16,32,64", help="channels per U-Net level (default 16,32,64)")
-    p.add_argument("--epochs", type=int, default=10, help="passes over the training images (default 10)")
+    p.add_argument("--epochs", type=int, default=None,
+                   help=f"passes over the training images (default {DEFAULT_EPOCHS}, the shipped recipe's over 23000 "
+                        f"frames, or as many as make {MIN_STEPS} optimiser steps on a smaller training set: 128 over "
+                        "CamVid's 71 images)")
     p.add_argument("--batch-size", type=int, default=16, help="images per step (default 16)")
     p.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate, one-cycle schedule (default 0.003)")
     p.add_argument("--from-onnx", type=Path, default=None, metavar="FILE",
@@ -562,7 +569,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     size = parse_size(args.size)
     widths = parse_widths(args.widths, size)
     for flag, value, lo in (("--epochs", args.epochs, 1), ("--batch-size", args.batch_size, 1)):
-        if value < lo:
+        if value is not None and value < lo:
             raise UsageError(f"`{flag}`: must be at least {lo}; got {value}")
     if not 0 < args.lr < 1:
         raise UsageError(f"`--lr`: must be in (0, 1); got {args.lr}")
@@ -607,6 +614,7 @@ def _fit_from(args: argparse.Namespace, data: Any, size: tuple[int, int],
 
     t0 = time.perf_counter()
     train_pairs = _subset(data.splits["train"], args.max_train, args.seed)
+    epochs = args.epochs if args.epochs is not None else default_epochs(len(train_pairs), args.batch_size, DEFAULT_EPOCHS)
     images, targets = load_arrays(train_pairs, data.lut, size)
     val = load_arrays(data.splits["val"], data.lut, size) if data.splits["val"] else None
     quiet = getattr(args, "json", False)
@@ -616,14 +624,14 @@ def _fit_from(args: argparse.Namespace, data: Any, size: tuple[int, int],
             print(f"segment: {json.dumps(row)}", file=sys.stderr, flush=True)
 
     model, history = fit(
-        images, targets, len(data.classes), data.path_index, widths=widths, epochs=args.epochs,
+        images, targets, len(data.classes), data.path_index, widths=widths, epochs=epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed, val=val, log=log,
     )
     training = {
         "architecture": f"U-Net, pixel unshuffle 2, levels {list(widths)}, concatenated skips, pixel shuffle head "
                         "(exported as a 6x6 stride-2 convolution and a 2x2 transposed convolution)",
         "loss": "categorical cross-entropy (paper 000 eq 29)", "optimiser": "Adam, one-cycle schedule",
-        "lr": args.lr, "epochs": args.epochs, "batch_size": args.batch_size, "seed": args.seed,
+        "lr": args.lr, "epochs": epochs, "batch_size": args.batch_size, "seed": args.seed,
         "threads": args.threads, "train_frames": len(train_pairs), "val_frames": len(data.splits["val"]),
         "augment": "mirror, zoom 0.75-1 with shift, brightness, contrast, gamma, colour cast, noise",
         "seconds": round(time.perf_counter() - t0, 1), "history": history,
