@@ -28,8 +28,9 @@ from robot.errors import UsageError
 
 IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
 DATASET_FORMAT = "robot-dataset/1"
-#: without ``--epochs``, ``place`` and ``classifier`` train a small training set (a class folder)
-#: for as many epochs as make this many optimiser steps (docs/models.md: 480 photos, 400 crops)
+#: without ``--epochs``, ``place``, ``classifier`` and ``segment`` train a small training set (a
+#: folder of one's own images) for as many epochs as make this many optimiser steps
+#: (docs/models.md: 480 photos, 400 crops, CamVid's 71 images)
 MIN_STEPS = 640
 
 
