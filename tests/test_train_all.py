@@ -217,3 +217,10 @@ def test_train_all_checks_the_hash_of_real_data_folders_and_csv_files_too(tmp_pa
         check_data(need, any_data=True)
     # a card that names no format it knows: nothing to compare
     assert current_hash(DataNeed(rooms, tmp_path / "m.json", "x", None, dataset={"format": "mine"})) is None
+    # a card trained on a rendered dataset, and a class folder under its name: the trainer would
+    # take it for real images
+    rendered = DataNeed(rooms, tmp_path / "m.json", "x", ["dataset", "--seeds", "0"], dataset={"format": "robot-dataset/1"})
+    with pytest.raises(UsageError, match=f"{rooms}: not a rendered dataset .no dataset.json., and .*m.json was trained "
+                                         "on one .robot-dataset/1.; render the card's own with `robot dataset --seeds 0"):
+        check_data(rendered, any_data=False)
+    check_data(rendered, any_data=True)

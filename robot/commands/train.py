@@ -259,15 +259,24 @@ def current_hash(need: DataNeed) -> str | None:
 
 
 def check_data(need: DataNeed, *, any_data: bool) -> None:
-    """Refuse a dataset whose hash is not the one ``need.card`` was trained on."""
+    """Refuse a dataset whose hash is not the one ``need.card`` was trained on, and a folder
+    that is not a rendered dataset where the card's was one (the trainer would take it for a
+    folder of real images)."""
     from robot.errors import UsageError
+    from robot.learn.dataset import FORMAT
+    from robot.learn.folders import is_rendered_dataset
 
-    found = current_hash(need)
-    if found is None or need.expected_hash is None or found == need.expected_hash or any_data:
+    if any_data:
         return
     fix = (f"render the card's own with `robot {' '.join(shlex.quote(a) for a in need.render)} --out "
            f"ROOT/{need.path.name}` and pass --data-root ROOT, or pass --any-data to train on this one"
            if need.render else "pass --any-data to train on it as it is")
+    if need.dataset.get("format") == FORMAT and not is_rendered_dataset(need.path):
+        raise UsageError(f"{need.path}: not a rendered dataset (no dataset.json), and {need.card} was trained on "
+                         f"one ({FORMAT}); {fix}")
+    found = current_hash(need)
+    if found is None or need.expected_hash is None or found == need.expected_hash:
+        return
     raise UsageError(f"{need.path}: the dataset's hash is {found}, not the {need.expected_hash} that {need.card} "
                      f"records (another dataset, or another version of it); {fix}")
 
