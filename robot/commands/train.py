@@ -240,17 +240,18 @@ def current_hash(need: DataNeed) -> str | None:
     the card does not name."""
     from robot.learn.common import files_hash
     from robot.learn.dataset import dataset_hash
-    from robot.learn.folders import is_rendered_dataset, open_class_folder
+    from robot.learn.folders import CLASS_FOLDERS, is_rendered_dataset, open_class_folder
+    from robot.learn.position import CSV_FORMAT
+    from robot.learn.segment import FOLDERS, open_segment_data
 
     fmt = need.dataset.get("format")
     if is_rendered_dataset(need.path):
         return dataset_hash(need.path)
-    if fmt == "class-folders":
+    if fmt == CLASS_FOLDERS:
         return open_class_folder(need.path).hash()
-    if fmt == "csv" and need.path.is_file():
+    if fmt == CSV_FORMAT and need.path.is_file():
         return files_hash([need.path])
-    if fmt == "image-folders":
-        from robot.learn.segment import open_segment_data
+    if fmt == FOLDERS:
 
         label_map = {int(k): str(v) for k, v in need.dataset.get("label_map", {}).items()}
         return open_segment_data(need.path, label_map=label_map or None, image_dir=need.dataset.get("image_dir"),

@@ -28,8 +28,10 @@ from robot.geometry import GroundPlane, PinholeCamera
 def geometric_for(source: dict[str, Any], args: argparse.Namespace) -> GroundPlane:
     """The nominal camera over the floor: the dataset's (robot-dataset/1), or for a CSV the
     configured robot's (``robot.app.ground_plane``; ``args.config`` if given)."""
+    from robot.learn.position import CSV_FORMAT
+
     cam = source.get("camera") or {}
-    if source.get("format") == "csv" or not cam:
+    if source.get("format") == CSV_FORMAT or not cam:
         from robot.app import ground_plane
         from robot.config import load_config
 

@@ -37,6 +37,8 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.learn.folders import (
+    CLASS_FOLDERS,
+    DATASET_FORMAT,
     MIN_STEPS,
     ClassFolder,
     default_epochs,
@@ -219,7 +221,7 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
             if not len(part):
                 raise UsageError(f"--data {root}: the {name} split gives no crops (--min-box {args.min_box}, --min-pixels {args.min_pixels}, --min-visible {args.min_visible})")
         dataset = {
-            "format": "robot-dataset/1",
+            "format": DATASET_FORMAT,
             "path": str(root),
             "hash": meta.get("hash"),
             "worlds": meta.get("splits", {}),
@@ -233,7 +235,7 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
     folder = open_class_folder(root)
     kept, held = stratified_split(folder.labels, args.holdout, args.seed)
     dataset = {
-        "format": "class-folders",
+        "format": CLASS_FOLDERS,
         "path": str(root),
         "hash": folder.hash(),
         "images": folder.counts(),

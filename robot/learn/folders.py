@@ -25,9 +25,11 @@ import cv2
 import numpy as np
 
 from robot.errors import UsageError
+from robot.learn.dataset import FORMAT as DATASET_FORMAT
 
 IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
-DATASET_FORMAT = "robot-dataset/1"
+#: a card's ``dataset.format`` for one folder per class of real images
+CLASS_FOLDERS = "class-folders"
 #: without ``--epochs``, ``place``, ``classifier`` and ``segment`` train a small training set (a
 #: folder of one's own images) for as many epochs as make this many optimiser steps
 #: (docs/models.md: 480 photos, 400 crops, CamVid's 71 images)
@@ -157,7 +159,7 @@ def scored_selection(folder: ClassFolder, card: Any, data: Path, model_path: Pat
     if unknown:
         raise UsageError(f"--data {data}: class folder(s) {unknown} are not classes of {model_path} ({list(card.classes)})")
     indices, split = np.arange(len(folder.labels)), "all"
-    if card.dataset_format == "class-folders" and card.dataset.get("hash") == folder.hash():
+    if card.dataset_format == CLASS_FOLDERS and card.dataset.get("hash") == folder.hash():
         _, indices = stratified_split(folder.labels, float(card.dataset["holdout"]), int(card.dataset["holdout_seed"]))
         split = "held-out"
     return indices, split, np.asarray([card.classes.index(c) for c in folder.classes], np.int64)

@@ -34,6 +34,8 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.learn.folders import (
+    CLASS_FOLDERS,
+    DATASET_FORMAT,
     MIN_STEPS,
     ClassFolder,
     default_epochs,
@@ -203,7 +205,7 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
             if not len(part):
                 raise UsageError(f"--data {root}: the {name} split has no frames")
         dataset = {
-            "format": "robot-dataset/1",
+            "format": DATASET_FORMAT,
             "path": str(root),
             "hash": meta.get("hash"),
             "worlds": meta.get("splits", {}),
@@ -217,7 +219,7 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
     folder = open_class_folder(root)
     kept, held = stratified_split(folder.labels, holdout, seed)
     dataset = {
-        "format": "class-folders",
+        "format": CLASS_FOLDERS,
         "path": str(root),
         "hash": folder.hash(),
         "images": folder.counts(),

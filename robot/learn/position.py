@@ -34,6 +34,8 @@ import numpy as np
 from robot.errors import UsageError
 from robot.perception.position import box_features, cut_by_border
 
+#: a card's ``dataset.format`` for a CSV of boxes and floor points, and its columns
+CSV_FORMAT = "csv"
 CSV_COLUMNS = ("x0", "y0", "x1", "y1", "image_w", "image_h", "floor_x_m", "floor_y_m")
 SPLITS = ("train", "val", "test")
 #: default floor range of the outputs (metres): ahead of the robot, and to either side
@@ -152,7 +154,7 @@ def _load_csv(path: Path, seed: int, ranges: tuple[tuple[float, float], ...]) ->
         if _keep(box, w, h, floor, ranges, dropped[split]):
             rows[split].append((*box, w, h, *floor, np.nan, np.nan))
     out = {s: _samples(rows[s], dropped[s]) for s in SPLITS}
-    return out, {"path": str(path), "format": "csv", "hash": files_hash([path]), "columns": list(CSV_COLUMNS)}
+    return out, {"path": str(path), "format": CSV_FORMAT, "hash": files_hash([path]), "columns": list(CSV_COLUMNS)}
 
 
 # -- the network -------------------------------------------------------------------------------
