@@ -37,19 +37,18 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.learn.folders import (
-    CLASS_FOLDERS,
     DATASET_FORMAT,
     MIN_STEPS,
     ClassFolder,
     default_epochs,
     frame_image,
+    holdout_split,
     is_rendered_dataset,
     open_class_folder,
     read_labels,
     read_meta,
     read_rgb,
     rendered_frames,
-    stratified_split,
 )
 from robot.perception.classify import BACKGROUND, classifier_input, crop_box
 
@@ -233,16 +232,7 @@ def load_crop_data(root: Path, args: argparse.Namespace) -> CropData:
         }
         return CropData(classes, splits, dataset, "test")
     folder = open_class_folder(root)
-    kept, held = stratified_split(folder.labels, args.holdout, args.seed)
-    dataset = {
-        "format": CLASS_FOLDERS,
-        "path": str(root),
-        "hash": folder.hash(),
-        "images": folder.counts(),
-        "holdout": args.holdout,
-        "holdout_seed": args.seed,
-        "crops": {"train": len(kept), "held-out": len(held)},
-    }
+    kept, held, dataset = holdout_split(folder, args.holdout, args.seed, "crops")
     return CropData(folder.classes, {"train": folder_crops(folder, kept, args.size), "held-out": folder_crops(folder, held, args.size)}, dataset, "held-out")
 
 

@@ -153,6 +153,23 @@ def stratified_split(labels: np.ndarray, fraction: float, seed: int) -> tuple[np
     return np.sort(np.asarray(kept, np.int64)), np.sort(np.asarray(held, np.int64))
 
 
+def holdout_split(folder: ClassFolder, holdout: float, seed: int, unit: str) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """(kept, held_out, the card's ``dataset``) of a class folder: :func:`stratified_split` of its
+    images, and what :func:`scored_selection` needs to find the held-out part again (hash, fraction,
+    seed), with the two parts' sizes under ``unit`` (``frames``, ``crops``)."""
+    kept, held = stratified_split(folder.labels, holdout, seed)
+    dataset = {
+        "format": CLASS_FOLDERS,
+        "path": str(folder.root),
+        "hash": folder.hash(),
+        "images": folder.counts(),
+        "holdout": holdout,
+        "holdout_seed": seed,
+        unit: {"train": len(kept), "held-out": len(held)},
+    }
+    return kept, held, dataset
+
+
 def scored_selection(folder: ClassFolder, card: Any, data: Path, model_path: Path) -> tuple[np.ndarray, str, np.ndarray]:
     """What ``robot eval`` scores of a class folder for a model whose ``card`` lists its classes:
     (image indices, split name, folder label -> card class index). The held-out part the model

@@ -34,18 +34,17 @@ import numpy as np
 
 from robot.errors import UsageError
 from robot.learn.folders import (
-    CLASS_FOLDERS,
     DATASET_FORMAT,
     MIN_STEPS,
     ClassFolder,
     default_epochs,
     frame_image,
+    holdout_split,
     is_rendered_dataset,
     open_class_folder,
     read_meta,
     read_rgb,
     rendered_frames,
-    stratified_split,
 )
 from robot.perception.place import FULL_FRAME, place_input, shrink
 
@@ -217,16 +216,7 @@ def load_place_data(root: Path, size: tuple[int, int], *, holdout: float, seed: 
     if key != "place":
         raise UsageError(f"--data {root}: `--classes {key}` is for rendered datasets; a class folder's classes are its sub-folders")
     folder = open_class_folder(root)
-    kept, held = stratified_split(folder.labels, holdout, seed)
-    dataset = {
-        "format": CLASS_FOLDERS,
-        "path": str(root),
-        "hash": folder.hash(),
-        "images": folder.counts(),
-        "holdout": holdout,
-        "holdout_seed": seed,
-        "frames": {"train": len(kept), "held-out": len(held)},
-    }
+    kept, held, dataset = holdout_split(folder, holdout, seed, "frames")
     return PlaceData(folder.classes, {"train": folder_part(folder, kept, size, rows), "held-out": folder_part(folder, held, size, rows)}, dataset, "held-out")
 
 
