@@ -396,6 +396,41 @@ def test_a_moving_obstacle_walks_its_route_and_can_hit_the_robot(make_world: Any
     assert (state.x, state.y) == pytest.approx(spec_walker.position_at(truth.t))
 
 
+def _walk_past_a_standing_robot(make_world: Any, **keys: Any) -> tuple[Any, list[tuple[float, float, float, float]]]:
+    """A person whose route crosses where the robot stands (3.0, 1.5), facing +x; 10 s in
+    0.05 s steps: (t, x, y, clearance) of each step."""
+    walker = {"name": "walker", "class": "person", "shape": "cylinder", "radius_m": 0.2, "height_m": 1.7,
+              "at": [3.0, 0.4], "waypoints": [[3.0, 2.6]], "speed_m_s": 0.5, "mode": "pingpong", "yield_m": 0.05,
+              **keys}
+    world = make_world(room([walker]), render=False)
+    world.place_robot(3.0, 1.5, 0.0)
+    trace = []
+    for k in range(1, 201):
+        world.advance_to(0.05 * k)
+        x, y = (float(v) for v in world.data.mocap_pos[0, :2])
+        trace.append((world.t, x, y, world.clearance_m()))
+    return world, trace
+
+
+def test_a_yielding_walker_holds_still_then_walks_round_a_robot_in_its_way(make_world: Any) -> None:
+    world, trace = _walk_past_a_standing_robot(make_world, patience_s=2.0)
+    assert world.collisions == []
+    assert min(c for *_, c in trace) >= 0.045  # never nearer than yield_m (the footprint has 2 cm to spare)
+    held = [(t, x, y) for t, x, y, _ in trace if y < 1.5]
+    still = [t for (t, x, y), (_t1, x1, y1) in zip(held, held[1:], strict=False) if (x, y) == (x1, y1)]
+    assert 1.9 <= len(still) * 0.05 <= 2.3  # it held still for its patience, then went on
+    assert max(y for _t, _x, y, _c in trace) > 2.0  # and got past the robot to the far side
+    steps = [math.dist(a[1:3], b[1:3]) for a, b in zip(trace, trace[1:], strict=False)]
+    assert max(steps) <= 1.5 * 0.5 * 0.05 + 1e-6  # walking, not jumping, round the robot
+
+
+def test_a_walker_without_patience_waits_for_ever(make_world: Any) -> None:
+    world, trace = _walk_past_a_standing_robot(make_world, patience_s=0.0)
+    assert world.collisions == []
+    assert max(y for _t, _x, y, _c in trace) < 1.5
+    assert trace[-1][1:3] == trace[-40][1:3]  # standing still beside the robot
+
+
 def test_truth_and_path_error(make_world: Any) -> None:
     world = make_world(room([CRATE]), render=False)
     world.place_robot(2.0, 1.7, 0.3)

@@ -13,6 +13,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.sim.world import (
+    DEFAULT_PATIENCE_S,
     START_CLEARANCE_M,
     TEXTURES,
     WALL_THICKNESS_M,
@@ -168,6 +169,7 @@ def test_wrong_types(mutate: Callable[[dict[str, Any]], None], key: str, value: 
         (lambda d: d["path"].update(colour=[0.1, 1.5, 0.2]), "path.colour[1]", "[0, 1]"),
         (lambda d: d["lighting"][0].update(level=3.0), "lighting[0].level", "[0, 2]"),
         (lambda d: d["obstacles"][2].update(speed_m_s=0.0), "obstacles[2].speed_m_s", "(0, 3]"),
+        (lambda d: d["obstacles"][2].update(patience_s=-1.0), "obstacles[2].patience_s", "[0, 3600]"),
         (lambda d: d["start"].update(yaw_deg=720.0), "start.yaw_deg", "[-360, 360]"),
         (lambda d: d["doors"][0].update(width_m=0.1), "doors[0].width_m", "[0.3, 5]"),
     ],
@@ -385,6 +387,21 @@ def test_distance_to_polyline_properties(points: list[tuple[float, float]], x: f
     if len(points) > 1:
         expected = min(point_segment_distance((x, y), a, b) for a, b in zip(points, points[1:], strict=False))
         assert d == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("key", ["yield_m", "patience_s", "pause_s"])
+def test_walking_keys_need_waypoints(key: str) -> None:
+    err = rejected(lambda d: d["obstacles"][0].update({key: 1.0}))
+    assert err.key == f"obstacles[0].{key}"
+    assert "absent unless `waypoints` is given" in str(err)
+
+
+def test_a_walker_has_patience_by_default() -> None:
+    data = base_world()
+    data["obstacles"][2]["yield_m"] = 0.05
+    assert parse_world(data).obstacles[2].patience_s == DEFAULT_PATIENCE_S
+    data["obstacles"][2]["patience_s"] = 0.0
+    assert parse_world(data).obstacles[2].patience_s == 0.0
 
 
 def test_light_level_schedule() -> None:

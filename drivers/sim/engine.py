@@ -517,6 +517,12 @@ class SimWorld:
             self._movers.append((int(m.body_mocapid[body_id]), obstacle))
         #: how long each walker has held still to let the robot by (its schedule runs late)
         self._mover_delay_s = [0.0] * len(self._movers)
+        #: how long each walker has held still without a break, and whether it is walking
+        #: round the robot (its patience ran out)
+        self._mover_held_s = [0.0] * len(self._movers)
+        self._mover_round = [False] * len(self._movers)
+        #: the way round (+1 counter-clockwise, -1 clockwise, 0 not blocked) of each walker
+        self._mover_turn = [0.0] * len(self._movers)
         #: obstacles held in place by :meth:`pin_obstacle`
         self._pinned: dict[str, tuple[float, float]] = {}
 
@@ -654,9 +660,19 @@ class SimWorld:
                 d.mocap_pos[mocap_id, 0], d.mocap_pos[mocap_id, 1] = pinned
                 continue
             x, y = obstacle.position_at(t_next - self._mover_delay_s[i])
-            if obstacle.yield_m > 0 and self._must_yield(mocap_id, obstacle, x, y):
-                self._mover_delay_s[i] += self._dt
-                continue
+            if obstacle.yield_m > 0:
+                if self._mover_round[i]:
+                    x, y, arrived = self._round_robot(i, x, y)
+                    if arrived:
+                        self._mover_round[i], self._mover_held_s[i] = False, 0.0
+                elif self._must_yield(mocap_id, obstacle, x, y):
+                    self._mover_delay_s[i] += self._dt
+                    self._mover_held_s[i] += self._dt
+                    patience = obstacle.patience_s
+                    self._mover_round[i] = patience > 0 and self._mover_held_s[i] >= patience
+                    continue
+                else:
+                    self._mover_held_s[i] = 0.0
             d.mocap_pos[mocap_id, 0] = x
             d.mocap_pos[mocap_id, 1] = y
         self._step_count += 1
@@ -683,17 +699,67 @@ class SimWorld:
         now_gap = self._gap_to_robot(float(d.mocap_pos[mocap_id, 0]), float(d.mocap_pos[mocap_id, 1]))
         return new_gap < now_gap - obstacle.plan_radius_m - 1e-9
 
-    def _gap_to_robot(self, x: float, y: float) -> float:
-        """Distance from (x, y) to the robot's footprint (its chassis rectangle, wheels included)."""
+    def _round_robot(self, i: int, x: float, y: float) -> tuple[float, float, bool]:
+        """One step of walker ``i`` walking round the robot towards its schedule's (x, y).
+
+        It moves at most 1.5 times its speed (so it catches up with the schedule) and never
+        nearer to the robot than ``yield_m``: straight for the schedule while that step keeps
+        its distance, otherwise about the robot's centre, always the same way round (the way
+        the schedule lay when the robot first blocked it), kept ``yield_m`` off the footprint.
+        Returns the new position and whether the walker has caught up with its schedule (and
+        so stops walking round)."""
         d = self._data
+        mocap_id, obstacle = self._movers[i]
+        keep = obstacle.plan_radius_m + obstacle.yield_m
+        cx, cy = float(d.mocap_pos[mocap_id, 0]), float(d.mocap_pos[mocap_id, 1])
+        reach = 1.5 * float(obstacle.speed_m_s or 0.0) * self._dt
+        dist = math.hypot(x - cx, y - cy)
+        f = min(1.0, reach / dist) if dist > 0 else 0.0
+        sx, sy = cx + f * (x - cx), cy + f * (y - cy)
+        if self._gap_to_robot(sx, sy) >= keep:
+            self._mover_turn[i] = 0.0
+            return sx, sy, f == 1.0
         rx, ry = float(d.qpos[0]), float(d.qpos[1])
+        if not self._mover_turn[i]:
+            turn = math.remainder(math.atan2(y - ry, x - rx) - math.atan2(cy - ry, cx - rx), math.tau)
+            self._mover_turn[i] = math.copysign(1.0, turn)
+        a = self._mover_turn[i] * reach / max(math.hypot(cx - rx, cy - ry), 1e-3)
+        ca, sa = math.cos(a), math.sin(a)
+        nx, ny = self._out_of_robot_way(rx + ca * (cx - rx) - sa * (cy - ry), ry + sa * (cx - rx) + ca * (cy - ry), keep)
+        return nx, ny, False
+
+    def _robot_box(self) -> tuple[float, float, float, float, float, float]:
+        """The robot's footprint: centre (x, y), heading cosine and sine, half length and
+        half width (the chassis rectangle, wheels included, 2 cm added to the width)."""
+        d = self._data
         w, _qx, _qy, z = (float(v) for v in d.qpos[3:7])
         yaw = 2.0 * math.atan2(z, w)
-        c, s = math.cos(yaw), math.sin(yaw)
+        return (float(d.qpos[0]), float(d.qpos[1]), math.cos(yaw), math.sin(yaw),
+                self.body.chassis_length_m / 2, self.body.chassis_width_m / 2 + 0.02)
+
+    def _out_of_robot_way(self, x: float, y: float, keep_m: float) -> tuple[float, float]:
+        """(x, y) if it is at least ``keep_m`` from the robot's footprint, else the nearest
+        point that is."""
+        rx, ry, c, s, half_l, half_w = self._robot_box()
+        along, across = c * (x - rx) + s * (y - ry), -s * (x - rx) + c * (y - ry)
+        qa, qc = abs(along) - half_l, abs(across) - half_w
+        if math.hypot(max(qa, 0.0), max(qc, 0.0)) >= keep_m:
+            return x, y
+        sa, sc = math.copysign(1.0, along), math.copysign(1.0, across)
+        if qa > 0 and qc > 0:  # off a corner: out along the corner's normal
+            r = math.hypot(qa, qc)
+            along, across = sa * (half_l + qa * keep_m / r), sc * (half_w + qc * keep_m / r)
+        elif qa >= qc:  # in front or behind
+            along = sa * (half_l + keep_m)
+        else:  # beside
+            across = sc * (half_w + keep_m)
+        return rx + c * along - s * across, ry + s * along + c * across
+
+    def _gap_to_robot(self, x: float, y: float) -> float:
+        """Distance from (x, y) to the robot's footprint (:meth:`_robot_box`)."""
+        rx, ry, c, s, half_l, half_w = self._robot_box()
         dx, dy = x - rx, y - ry
         along, across = c * dx + s * dy, -s * dx + c * dy
-        half_l = self.body.chassis_length_m / 2
-        half_w = self.body.chassis_width_m / 2 + 0.02
         return math.hypot(max(abs(along) - half_l, 0.0), max(abs(across) - half_w, 0.0))
 
     def _record_contacts(self, t: float, x: float, y: float) -> None:

@@ -295,6 +295,10 @@ class TapePath:
         return sum(math.dist(a, b) for a, b in zip(self.points, self.points[1:], strict=False))
 
 
+#: how long a yielding walker holds still before it walks round the robot (`patience_s`)
+DEFAULT_PATIENCE_S = 3.0
+
+
 @dataclass(frozen=True, slots=True)
 class Obstacle:
     """A box or a cylinder standing on the floor, static or moving along ``waypoints``.
@@ -303,7 +307,8 @@ class Obstacle:
     ``[at, *waypoints]`` at ``speed_m_s``, pausing ``pause_s`` at every vertex it reaches;
     ``mode="loop"`` closes the route back to ``at``, ``"pingpong"`` walks it back and forth.
     Its yaw stays ``yaw_deg``. With ``yield_m > 0`` it holds still whenever walking on would
-    bring its edge closer than ``yield_m`` to the robot's, and resumes its schedule from there.
+    bring its edge closer than ``yield_m`` to the robot's, and resumes its schedule from there;
+    after holding still ``patience_s`` it walks round the robot instead, ``yield_m`` off it.
     """
 
     name: str
@@ -325,6 +330,9 @@ class Obstacle:
     #: a walker that would come closer than this to the robot holds still instead (people
     #: do not walk into a robot they can see); 0 walks blindly
     yield_m: float = 0.0
+    #: a yielding walker held still this long walks round the robot (a person does not wait
+    #: for ever for a robot that waits for them); 0 waits for ever
+    patience_s: float = DEFAULT_PATIENCE_S
     _legs: tuple[tuple[float, float, Point, Point], ...] = field(
         default=(), init=False, repr=False, compare=False)
     _leg_starts: tuple[float, ...] = field(default=(), init=False, repr=False, compare=False)
@@ -868,12 +876,12 @@ _ROOM_KEYS = ("name", "footprint", "wall_height_m", "wall_texture", "floor_textu
 _DOOR_KEYS = ("between", "at", "width_m")
 _PATH_KEYS = ("points", "width_m", "colour")
 _OBSTACLE_COMMON = ("name", "class", "shape", "at", "yaw_deg", "colour",
-                    "waypoints", "speed_m_s", "mode", "pause_s", "start_s", "yield_m")
+                    "waypoints", "speed_m_s", "mode", "pause_s", "start_s", "yield_m", "patience_s")
 _OBSTACLE_KEYS = {
     "box": (*_OBSTACLE_COMMON, "size_m"),
     "cylinder": (*_OBSTACLE_COMMON, "radius_m", "height_m"),
 }
-_MOVING_KEYS = ("speed_m_s", "mode", "pause_s", "start_s", "yield_m")
+_MOVING_KEYS = ("speed_m_s", "mode", "pause_s", "start_s", "yield_m", "patience_s")
 _LIGHT_KEYS = ("at_s", "level", "ramp_s")
 _START_KEYS = ("at", "yaw_deg")
 _GOAL_KEYS = ("name", "at", "radius_m")
@@ -993,6 +1001,7 @@ def parse_world(data: Mapping[str, Any], file: str = "<memory>") -> WorldSpec:
             kwargs["pause_s"] = t.number("pause_s", 0.0, 3600.0, 0.0)
             kwargs["start_s"] = t.number("start_s", 0.0, 1e6, 0.0)
             kwargs["yield_m"] = t.number("yield_m", 0.0, 3.0, 0.0)
+            kwargs["patience_s"] = t.number("patience_s", 0.0, 3600.0, DEFAULT_PATIENCE_S)
         else:
             for key in _MOVING_KEYS:
                 if key in t.data:
