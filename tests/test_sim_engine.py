@@ -424,6 +424,22 @@ def test_a_yielding_walker_holds_still_then_walks_round_a_robot_in_its_way(make_
     assert max(steps) <= 1.5 * 0.5 * 0.05 + 1e-6  # walking, not jumping, round the robot
 
 
+def test_a_walker_walking_round_is_no_faster_when_the_robot_drives_at_it(make_world: Any) -> None:
+    walker = {"name": "walker", "class": "person", "shape": "cylinder", "radius_m": 0.2, "height_m": 1.7,
+              "at": [3.0, 0.4], "waypoints": [[3.0, 2.6]], "speed_m_s": 0.5, "mode": "pingpong", "yield_m": 0.05,
+              "patience_s": 0.5}
+    world = make_world(room([walker]), render=False)
+    world.place_robot(3.0, 1.5, -math.pi / 2)  # facing the walker as it comes
+    world.advance_to(2.5)  # held from about 1.6 s, walking round from about 2.1 s
+    world.set_wheel_duty(1.0, 1.0)
+    last = tuple(float(v) for v in world.data.mocap_pos[0, :2])
+    for k in range(1, 41):
+        world.advance_to(2.5 + 0.05 * k)
+        now = tuple(float(v) for v in world.data.mocap_pos[0, :2])
+        assert math.dist(now, last) <= 1.5 * 0.5 * 0.05 + 1e-6
+        last = now
+
+
 def test_a_walker_without_patience_waits_for_ever(make_world: Any) -> None:
     world, trace = _walk_past_a_standing_robot(make_world, patience_s=0.0)
     assert world.collisions == []

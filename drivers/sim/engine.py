@@ -702,8 +702,8 @@ class SimWorld:
     def _round_robot(self, i: int, x: float, y: float) -> tuple[float, float, bool]:
         """One step of walker ``i`` walking round the robot towards its schedule's (x, y).
 
-        It moves at most 1.5 times its speed (so it catches up with the schedule) and never
-        nearer to the robot than ``yield_m``: straight for the schedule while that step keeps
+        It moves at most 1.5 times its speed (so it catches up with the schedule) and, as far as
+        that allows, never nearer to the robot than ``yield_m``: straight for the schedule while that step keeps
         its distance, otherwise about the robot's centre, always the same way round (the way
         the schedule lay when the robot first blocked it), kept ``yield_m`` off the footprint.
         Returns the new position and whether the walker has caught up with its schedule (and
@@ -726,6 +726,9 @@ class SimWorld:
         a = self._mover_turn[i] * reach / max(math.hypot(cx - rx, cy - ry), 1e-3)
         ca, sa = math.cos(a), math.sin(a)
         nx, ny = self._out_of_robot_way(rx + ca * (cx - rx) - sa * (cy - ry), ry + sa * (cx - rx) + ca * (cy - ry), keep)
+        moved = math.hypot(nx - cx, ny - cy)
+        if moved > reach:  # no faster than it walks, even when the robot comes at it
+            nx, ny = cx + (nx - cx) * reach / moved, cy + (ny - cy) * reach / moved
         return nx, ny, False
 
     def _robot_box(self) -> tuple[float, float, float, float, float, float]:
