@@ -61,6 +61,8 @@ SONAR_MAX_INCIDENCE_DEG = 50.0
 CLEARANCE_MAX_M = 5.0
 #: a contact with the same object that breaks for less than this continues one collision
 COLLISION_GAP_S = 0.2
+#: a walker walking round the robot goes up to this many times its speed, to catch up with its schedule
+WALK_ROUND_PACE = 1.5
 #: the first loop-to-sim time mapping may not jump further ahead than this
 MAX_FIRST_JUMP_S = 60.0
 #: how often :meth:`SimWorld.advance_to` samples the clearance for ``min_clearance_m``
@@ -517,10 +519,9 @@ class SimWorld:
             self._movers.append((int(m.body_mocapid[body_id]), obstacle))
         #: how long each walker has held still to let the robot by (its schedule runs late)
         self._mover_delay_s = [0.0] * len(self._movers)
-        #: how long each walker has held still without a break, and whether it is walking
-        #: round the robot (its patience ran out)
+        #: how long each walker has held still without a break; once that is its
+        #: ``patience_s`` it walks round the robot until it has caught up with its schedule
         self._mover_held_s = [0.0] * len(self._movers)
-        self._mover_round = [False] * len(self._movers)
         #: the way round (+1 counter-clockwise, -1 clockwise, 0 not blocked) of each walker
         self._mover_turn = [0.0] * len(self._movers)
         #: obstacles held in place by :meth:`pin_obstacle`
@@ -661,15 +662,13 @@ class SimWorld:
                 continue
             x, y = obstacle.position_at(t_next - self._mover_delay_s[i])
             if obstacle.yield_m > 0:
-                if self._mover_round[i]:
-                    x, y, arrived = self._round_robot(i, x, y)
-                    if arrived:
-                        self._mover_round[i], self._mover_held_s[i] = False, 0.0
+                if 0 < obstacle.patience_s <= self._mover_held_s[i]:  # out of patience
+                    x, y, caught_up = self._round_robot(i, x, y)
+                    if caught_up:
+                        self._mover_held_s[i] = 0.0
                 elif self._must_yield(mocap_id, obstacle, x, y):
                     self._mover_delay_s[i] += self._dt
                     self._mover_held_s[i] += self._dt
-                    patience = obstacle.patience_s
-                    self._mover_round[i] = patience > 0 and self._mover_held_s[i] >= patience
                     continue
                 else:
                     self._mover_held_s[i] = 0.0
@@ -702,24 +701,24 @@ class SimWorld:
     def _round_robot(self, i: int, x: float, y: float) -> tuple[float, float, bool]:
         """One step of walker ``i`` walking round the robot towards its schedule's (x, y).
 
-        It moves at most 1.5 times its speed (so it catches up with the schedule) and, as far as
-        that allows, never nearer to the robot than ``yield_m``: straight for the schedule while that step keeps
-        its distance, otherwise about the robot's centre, always the same way round (the way
-        the schedule lay when the robot first blocked it), kept ``yield_m`` off the footprint.
-        Returns the new position and whether the walker has caught up with its schedule (and
-        so stops walking round)."""
+        It moves at most :data:`WALK_ROUND_PACE` times its speed (so it catches up with the
+        schedule) and, as far as that allows, never nearer to the robot than ``yield_m``:
+        straight for the schedule while that step keeps its distance, otherwise about the
+        robot's centre, always the same way round (the way the schedule lay when the robot
+        first blocked it), kept ``yield_m`` off the footprint. Returns the new position and
+        whether the walker has caught up with its schedule (and so stops walking round)."""
         d = self._data
         mocap_id, obstacle = self._movers[i]
         keep = obstacle.plan_radius_m + obstacle.yield_m
         cx, cy = float(d.mocap_pos[mocap_id, 0]), float(d.mocap_pos[mocap_id, 1])
-        reach = 1.5 * float(obstacle.speed_m_s or 0.0) * self._dt
+        reach = WALK_ROUND_PACE * float(obstacle.speed_m_s or 0.0) * self._dt
         dist = math.hypot(x - cx, y - cy)
         f = min(1.0, reach / dist) if dist > 0 else 0.0
         sx, sy = cx + f * (x - cx), cy + f * (y - cy)
         if self._gap_to_robot(sx, sy) >= keep:
             self._mover_turn[i] = 0.0
             return sx, sy, f == 1.0
-        rx, ry = float(d.qpos[0]), float(d.qpos[1])
+        rx, ry = self._robot_box()[:2]
         if not self._mover_turn[i]:
             turn = math.remainder(math.atan2(y - ry, x - rx) - math.atan2(cy - ry, cx - rx), math.tau)
             self._mover_turn[i] = math.copysign(1.0, turn)
