@@ -38,6 +38,7 @@ from robot.safety import Safety, TaskHealth
 from robot.state import Board, Command, SafetyVerdict
 
 if TYPE_CHECKING:
+    from robot.perception.objects import ObjectFinder
     from robot.perception.place import PlaceClassifier, RoomFilter
     from robot.state import Frame
 
@@ -101,6 +102,26 @@ def place_classifier(cfg: Config) -> PlaceClassifier | None:
     return PlaceClassifier(OnnxModel(model_path(cfg, "place"), threads=cfg.models.threads))
 
 
+def object_finder(cfg: Config, ground: GroundPlane) -> ObjectFinder | None:
+    """The detector, classifier and position MLP when ``[models] objects = "on"`` (a missing
+    or mis-shaped model stops start-up naming the file), else ``None``."""
+    if cfg.models.objects != "on":
+        return None
+    from robot.inference import OnnxModel, model_path
+    from robot.perception.classify import ObstacleClassifier
+    from robot.perception.detector import Detector
+    from robot.perception.objects import ObjectFinder
+    from robot.perception.position import PositionModel
+
+    threads = cfg.models.threads
+    return ObjectFinder(
+        Detector.load(model_path(cfg, "detector"), threads=threads),
+        ObstacleClassifier(OnnxModel(model_path(cfg, "classifier"), threads=threads)),
+        PositionModel.load(model_path(cfg, "position"), threads=threads),
+        ground,
+    )
+
+
 class Firmware:
     def __init__(
         self,
@@ -135,6 +156,7 @@ class Firmware:
             from robot.perception.place import RoomFilter
 
             self.place_filter = RoomFilter(self.place.classes, cfg.models.place_dwell_s)
+        self.objects = object_finder(cfg, ground)
         self.detector = ObstacleDetector(
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
         )
@@ -154,6 +176,7 @@ class Firmware:
         self._last_frame_seq = -1
         self._last_path_seq = -1
         self._last_place_seq = -1
+        self._last_objects_seq = -1
         self._last_control_t: float | None = None
         lp = cfg.loop
         sonar_period = max(1.0 / lp.sonar_hz, sonar.min_period_s)
@@ -169,12 +192,17 @@ class Firmware:
         ]
         if self.place is not None:
             self.tasks.append(PeriodicTask("place", 1.0 / lp.place_hz, self._place_step, phase_s=0.013))
+        if self.objects is not None:
+            self.tasks.append(PeriodicTask("objects", 1.0 / lp.objects_hz, self._objects_step, phase_s=0.017))
         self.loop = ControlLoop(runtime, self.tasks, on_start=[self.camera.start], on_exit=[self.stop_motors])
 
     def warm_up_models(self) -> float:
-        """Warm every onnxruntime session the firmware runs (the U-Net, the place classifier),
-        so the first frames of the first drive are not the slow ones; returns the seconds."""
+        """Warm every onnxruntime session the firmware runs (the U-Net, the place classifier,
+        the object models), so the first frames of the first drive are not the slow ones;
+        returns the seconds."""
         models = [net.model for net in (self.segmenter, self.place) if net is not None]
+        if self.objects is not None:
+            models += self.objects.models
         return sum(model.warm_up() for model in models)
 
     # -- tasks --------------------------------------------------------------------------------
@@ -241,6 +269,16 @@ class Firmware:
         self.board.place = estimate
         tick.input_age("frame", self.runtime.now() - frame.t)
         self.recorder.write("place", estimate.t, estimate)
+
+    async def _objects_step(self, tick: Tick) -> None:
+        frame = self.board.frame
+        if self.objects is None or frame is None or frame.seq == self._last_objects_seq:
+            return
+        self._last_objects_seq = frame.seq
+        found = await self.runtime.compute("objects", self.objects.find, frame)
+        self.board.objects = found
+        tick.input_age("frame", self.runtime.now() - frame.t)
+        self.recorder.write("objects", found.t, found)
 
     async def _detect_step(self, tick: Tick) -> None:
         frame = self.board.frame

@@ -134,7 +134,7 @@ def model_paths(cfg: Config) -> list[Path]:
     """Every ONNX file the config names: each string value ending in ``.onnx`` (a relative one
     taken from the ``models`` package folder), and the models the firmware loads by name (the
     U-Net when ``[models] path_follower = "segment"``, the room classifier when ``[models] place =
-    "on"``)."""
+    "on"``, the detector, classifier and position MLP when ``[models] objects = "on"``)."""
     import models
 
     base = Path(models.__file__).resolve().parent
@@ -153,6 +153,8 @@ def model_paths(cfg: Config) -> list[Path]:
         found.append(model_path(cfg, "segment"))
     if cfg.models.place == "on":
         found.append(model_path(cfg, "place"))
+    if cfg.models.objects == "on":
+        found += [model_path(cfg, name) for name in ("detector", "classifier", "position")]
     return found
 
 

@@ -42,6 +42,8 @@ class LoopConfig:
     watchdog_hz: float = field(default=2.0, metadata=_num(0.5, 20, unit="Hz"))
     #: the room classifier's rate when ``[models] place = "on"`` (the room changes in seconds)
     place_hz: float = field(default=2.0, metadata=_num(0.1, 30, unit="Hz"))
+    #: the detector, classifier and position MLP's rate when ``[models] objects = "on"``
+    objects_hz: float = field(default=5.0, metadata=_num(0.1, 30, unit="Hz"))
     workers: int = field(default=2, metadata=_num(1, 8))
 
 
@@ -260,6 +262,9 @@ class ModelsConfig:
     place: str = field(default="off", metadata=_choice("on", "off"))
     #: the room estimate's filter: the mean time the robot stays in one room (0: each frame alone)
     place_dwell_s: float = field(default=10.0, metadata=_num(0.0, 3600.0, unit="s"))
+    #: run the detector, the classifier on its boxes and the position MLP on the newest frame at
+    #: `[loop] objects_hz`: the `/objects` topic and the status's `objects`
+    objects: str = field(default="off", metadata=_choice("on", "off"))
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,7 @@ TOPICS: dict[str, str] = {
     "status": "/status",
     "pose": "/pose",
     "place": "/place",
+    "objects": "/objects",
 }
 #: the topic the obstacle mask goes to (written with ``obstacles``)
 MASK_TOPIC = "/detections/mask"

@@ -70,6 +70,18 @@ STATUS_PERIOD_S = 0.25
 REPORT_TIMEOUT_S = 300.0
 
 
+def _objects_status(objects: Any) -> list[dict[str, Any]] | None:
+    """The latest frame's obstacles by class and floor point (MLP), for the status line;
+    ``None`` while the objects task is off or has not run."""
+    if objects is None:
+        return None
+    return [
+        {"label": o.label, "x_m": round(o.floor_m[0], 2), "y_m": round(o.floor_m[1], 2)}
+        if o.floor_m is not None else {"label": o.label, "x_m": None, "y_m": None}
+        for o in objects.items if o.is_obstacle
+    ]
+
+
 class RequestError(UsageError):
     """A request the service refuses; the message goes back to the client, the service goes on."""
 
@@ -276,6 +288,7 @@ class Service:
             "range_m": range_m,
             "range_state": reading.state.value if reading is not None else None,
             "room": board.place.place if board.place is not None else None,
+            "objects": _objects_status(board.objects),
             "safety": list(board.verdict.reasons) if board.verdict is not None else [],
             "tasks": tasks,
             "overruns": sum(t.stats.overruns for t in fw.loop.tasks.values()),

@@ -96,6 +96,8 @@ class Board:
     fused: Any = None
     #: the room classifier's latest estimate (robot.perception.place.PlaceEstimate)
     place: Any = None
+    #: the detector, classifier and position MLP's latest result (robot.perception.objects.Objects)
+    objects: Any = None
     #: distance travelled (integrated commanded speed) since the start
     odometry_m: float = 0.0
     #: ``odometry_m`` when ``last_valid_range`` arrived

@@ -374,6 +374,10 @@ def test_the_firmware_s_models_are_checked_and_the_colour_follower_needs_none() 
     assert check.model_paths(load_config(None, overrides={**colour, "detect.appearance": "off"})) == []
     row = check.check_models(check.model_paths(load_config(None)), appearance=True)
     assert row == check.Row("models", check.OK, "1 loaded with the shapes their cards declare: segment.onnx")
+    objects = load_config(None, overrides={"models.objects": "on"})
+    names = [p.name for p in check.model_paths(objects)]
+    assert names == ["segment.onnx", "detector.onnx", "classifier.onnx", "position.onnx"]
+    assert check.check_models(check.model_paths(objects), appearance=True).status == check.OK
 
 
 def write_segment_model(folder: Path, card: dict) -> Path:

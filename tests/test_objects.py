@@ -1,0 +1,126 @@
+"""The objects task: the shipped detector, classifier and position MLP on the simulated robot's
+frames (``[models] objects = "on"``), against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import bisect
+import io
+import json
+from pathlib import Path
+
+import pytest
+
+from robot.errors import UsageError
+from robot.inference import ModelError
+from robot.perception.objects import ObjectFinder, Objects, SeenObject
+from robot.sim import FaultWindow, SimOptions, run_sim
+from tests.test_closed_loop import ROOM, first_stop_after, wheels_at
+
+#: the test room's crate: 0.3 m square, pinned ahead of the robot on the tape
+CRATE_HALF_M = 0.15
+
+
+@pytest.fixture
+def room(tmp_path: Path) -> Path:
+    path = tmp_path / "room.toml"
+    path.write_text(ROOM)
+    return path
+
+
+def objects_config(tmp_path: Path, extra: str = "") -> Path:
+    cfg = tmp_path / "objects.toml"
+    cfg.write_text('[models]\nobjects = "on"\n[loop]\nobjects_hz = 5.0\n' + extra)
+    return cfg
+
+
+def drive(room: Path, cfg: Path, duration_s: float, events=(), faults=()):  # type: ignore[no-untyped-def]
+    def ready(loop, fw, faults_):  # type: ignore[no-untyped-def]
+        for t, fn in events:
+            loop.call_at(t, fn, fw.motors.world)
+
+    opts = SimOptions(world=str(room), duration_s=duration_s, seed=2, progress=False, plots=False, config=[cfg],
+                      faults=[FaultWindow.parse(f) for f in faults])
+    return run_sim(opts, stream=io.StringIO(), on_loop_ready=ready)
+
+
+def test_the_objects_task_finds_the_crate_ahead_with_its_class_and_floor_point(room: Path, tmp_path: Path) -> None:
+    """A crate pinned 1.2 m ahead, which the robot then drives up to: at 5 Hz the task boxes it,
+    the classifier calls it a box, and the mathematical solution puts its near face where the
+    simulator has it within 5 cm forward and across; the MLP within 10 cm while the face is 0.6 m
+    or more away (nearer, where the crate fills the frame's height, it errs by up to 22 cm:
+    docs/models.md). Recorded on ``objects``, the latest on the board."""
+    pinned: list[float] = []
+
+    def place(world) -> None:  # type: ignore[no-untyped-def]
+        x, y, _yaw = world.pose()
+        pinned.extend([x + 1.2, y])
+        world.pin_obstacle("crate", x + 1.2, y)
+
+    run = drive(room, objects_config(tmp_path), 4.0, [(0.5, place)])
+    found = run.recorder.get("objects")
+    assert 19 <= len(found) <= 21  # 5 Hz over 4 s
+    assert run.firmware.board.objects is found[-1][1]
+    assert run.firmware.loop.tasks["objects"].stats.overruns == 0
+    times = [s[0] for s in run.truth]
+    checked = 0
+    for t, objects in found:
+        assert isinstance(objects, Objects) and objects.t == t
+        if t < 0.6:
+            continue
+        _, x, y, yaw, *_ = run.truth[bisect.bisect_right(times, t) - 1]
+        assert abs(yaw) < 0.1  # on the straight tape: the robot frame is the world's, shifted
+        crates = [o for o in objects.items if o.label == "box" and o.floor_m is not None]
+        assert len(crates) == 1, objects.items
+        near_x, across = pinned[0] - CRATE_HALF_M - x, pinned[1] - y
+        (mx, my), (gx, gy) = crates[0].floor_m, crates[0].floor_geometric_m  # type: ignore[misc]
+        assert abs(gx - near_x) < 0.05 and abs(gy - across) < 0.05, (t, crates[0], near_x, across)
+        if near_x >= 0.6:
+            assert abs(mx - near_x) < 0.10 and abs(my - across) < 0.05, (t, crates[0], near_x, across)
+        assert crates[0].detector_label == "box" and crates[0].probability > 0.5
+        checked += 1
+    assert checked >= 15
+
+
+def test_the_robot_drives_on_when_the_objects_task_dies(room: Path, tmp_path: Path) -> None:
+    """Nothing steers on the objects: a dead objects task leaves them stale and the robot
+    follows the tape on (the motor trace never stops after the kill)."""
+    run = drive(room, objects_config(tmp_path), 4.0, faults=["kill:objects@1.0"])
+    assert not run.firmware.loop.tasks["objects"].alive
+    last = max(t for t, _ in run.recorder.get("objects"))
+    assert last < 1.0
+    assert first_stop_after(run, 1.0) is None or first_stop_after(run, 1.0) >= 3.99
+    assert wheels_at(run, 3.9) != (0.0, 0.0)
+
+
+def test_a_missing_object_model_stops_start_up_naming_the_file(room: Path, tmp_path: Path) -> None:
+    models = tmp_path / "models"
+    models.mkdir()
+    shipped = Path(__file__).resolve().parents[1] / "models"
+    for name in ("segment", "detector", "position"):  # no classifier
+        for suffix in (".onnx", ".json"):
+            (models / f"{name}{suffix}").write_bytes((shipped / f"{name}{suffix}").read_bytes())
+    cfg = tmp_path / "objects.toml"
+    cfg.write_text(f'[models]\nobjects = "on"\ndir = "{models}"\n')
+    with pytest.raises((ModelError, UsageError), match="models/classifier.onnx"):
+        drive(room, cfg, 1.0)
+
+
+def test_the_firmware_warms_the_three_sessions_and_the_status_lists_the_obstacles(room: Path, tmp_path: Path) -> None:
+    """The service warms the detector's, classifier's and MLP's sessions before it is ready;
+    its status lists the latest frame's obstacles (not the boxes the classifier calls
+    background) by class and floor point, ``None`` for a box cut by the border."""
+    from robot.service import _objects_status
+
+    run = drive(room, objects_config(tmp_path), 0.5)
+    finder: ObjectFinder = run.firmware.objects
+    assert [m.path.stem for m in finder.models] == ["detector", "classifier", "position"]
+    assert run.firmware.warm_up_models() > 0
+    seen = Objects(1.0, (
+        SeenObject((10, 20, 60, 90), "box", 0.8, "box", 0.99, (1.234, -0.456), (1.2, -0.45)),
+        SeenObject((0, 20, 60, 90), "chair", 0.5, "chair", 0.9, None, None),
+        SeenObject((100, 20, 160, 90), "bin", 0.4, "background", 0.7, (2.0, 0.1), (2.1, 0.1)),
+    ))  # fmt: skip
+    status = _objects_status(seen)
+    assert status == [{"label": "box", "x_m": 1.23, "y_m": -0.46}, {"label": "chair", "x_m": None, "y_m": None}]
+    assert json.loads(json.dumps(status)) == status
+    assert _objects_status(None) is None
