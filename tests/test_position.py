@@ -201,3 +201,45 @@ def test_bad_inputs_name_the_file_and_what_is_allowed(tmp_path: Path) -> None:
     data = write_dataset(tmp_path / "d", frames=6)
     with pytest.raises(UsageError, match=r"--range-x: HI must be above LO; got 2.0 1.0"):
         train(train_args(data, tmp_path / "x.onnx", range_x=[2.0, 1.0]))
+
+
+def test_a_box_s_ray_is_matched_to_the_one_obstacle_it_looks_at() -> None:
+    """The floor point a detected box is scored against (``robot eval position --world``): where
+    the ray of its bottom-centre enters the footprint it meets, a near miss within the gate, no
+    obstacle, or several along the ray (ambiguous: left unscored)."""
+    from drivers.sim.world import Shape2D, rect_shape
+    from robot.eval.position import MATCH_GATE_M, true_floor_point
+
+    crate = rect_shape(1.15, 0.0, 0.15, 0.15)
+    person = Shape2D(((2.0, 0.6),), 0.2)
+    ahead = (0.07, 0.0, 1.0, 0.0)
+    assert true_floor_point(ahead, [person, crate]) == (1, (1.0, 0.0))
+    # a ray that passes just beside the crate: its nearest point, within the gate
+    beside = (0.07, 0.15 + MATCH_GATE_M / 2, 1.0, 0.0)
+    index, (x, y) = true_floor_point(beside, [crate])  # type: ignore[misc]
+    assert index == 0 and 1.0 <= x <= 1.3 and y == pytest.approx(0.15)
+    assert true_floor_point((0.07, 0.15 + 2 * MATCH_GATE_M, 1.0, 0.0), [crate]) is None
+    assert true_floor_point((0.07, 0.0, -1.0, 0.0), [crate]) is None  # behind the camera
+    d = math.hypot(2.0 - 0.07, 0.6)
+    towards_person = (0.07, 0.0, (2.0 - 0.07) / d, 0.6 / d)
+    assert true_floor_point(towards_person, [person])[0] == 0  # type: ignore[index]
+    assert true_floor_point(ahead, [crate, rect_shape(2.0, 0.0, 0.2, 0.2)]) == "ambiguous"
+
+
+def test_eval_position_along_a_drive_scores_the_detector_s_boxes_against_the_simulator(tmp_path: Path) -> None:
+    """``robot eval position --world``: the objects pipeline end to end (the shipped detector,
+    classifier and MLP) on a drive past a crate beside the tape; every box it scores is the
+    crate, classified as a box, the mathematical solution within 10 cm of the simulator's point."""
+    from robot.eval.position import evaluate, format_result
+    from tests.test_closed_loop import ROOM
+
+    world = tmp_path / "room.toml"
+    world.write_text(ROOM.replace("at = [2.0, 2.6]", "at = [2.6, 1.95]"))
+    args = argparse.Namespace(world=str(world), duration=8.0, seed=1, model=None, data=None)
+    result = evaluate(args)
+    assert result["frames"] >= 30 and result["samples"] >= 10
+    assert result["unmatched"] == 0 and result["ambiguous"] == 0
+    assert result["class_agreement"] == 1.0
+    assert result["geometric"]["mean_err_x_cm"] < 10 and result["geometric"]["mean_err_y_cm"] < 5
+    assert result["mlp"]["scored"] == result["samples"] and math.isfinite(result["mlp"]["mean_err_x_cm"])
+    assert "on no obstacle" in format_result(result)

@@ -141,12 +141,13 @@ def score_images(model: OnnxModel, part: Any, classes: tuple[str, ...], views: l
 
 
 def drive_frames(world: str, *, duration_s: float, seed: int, hz: float,
-                 config: list[Path] | None = None) -> tuple[Any, list[tuple[Frame, str | None]]]:
+                 config: list[Path] | None = None) -> tuple[Any, list[tuple[Frame, Any]]]:
     """Drive ``world`` as ``robot sim`` does and keep a camera frame every ``1 / hz`` s of frame
-    time until the robot reaches the goal: (the world spec, [(frame, true room or None)])."""
+    time until the robot reaches the goal: (the world spec, [(frame, the simulator's
+    :class:`~drivers.sim.engine.Truth` when it was taken: pose, room, obstacles)])."""
     from robot.sim import SimOptions, run_sim
 
-    kept: list[tuple[Frame, str | None]] = []
+    kept: list[tuple[Frame, Any]] = []
     state = {"next": 0.0, "done": False}
 
     def on_frame(frame: Frame, sim_world: Any) -> None:
@@ -158,7 +159,7 @@ def drive_frames(world: str, *, duration_s: float, seed: int, hz: float,
             state["done"] = True
             return
         state["next"] = frame.t + 1.0 / hz
-        kept.append((frame, truth.room))  # each delivery is a new Frame: keeping it is safe
+        kept.append((frame, truth))  # each delivery is a new Frame: keeping it is safe
 
     run = run_sim(SimOptions(world=world, duration_s=duration_s, seed=seed, config=config, progress=False, plots=False),
                   stream=io.StringIO(), on_frame=on_frame)
@@ -183,7 +184,8 @@ def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int
     by_room = str(model.card.dataset.get("classes_from", "place")) == "room"
     kinds = {r.name: r.kind for r in spec.rooms}
     # the class each frame should get: its room (world/room) or the room's kind; None in a doorway
-    labels = [None if room is None else f"{spec.name}/{room}" if by_room else kinds.get(room) for _frame, room in frames]
+    rooms = [truth.room for _frame, truth in frames]
+    labels = [None if room is None else f"{spec.name}/{room}" if by_room else kinds.get(room) for room in rooms]
     index = {c: i for i, c in enumerate(classifier.classes)}
     unknown = sorted({name for name in labels if name is not None and name not in index})
     if unknown:
@@ -191,7 +193,7 @@ def evaluate_drive(model: OnnxModel, world: str, *, duration_s: float, seed: int
                          f"{list(classifier.classes)}")
     room_filter = RoomFilter(classifier.classes, dwell_s)
     truth, raw, filtered = [], [], []
-    for (frame, _room), name in zip(frames, labels, strict=True):
+    for (frame, _truth), name in zip(frames, labels, strict=True):
         alone = classifier.classify(frame)
         estimate = room_filter.update(alone)
         if name is None:  # between two rooms: not scored

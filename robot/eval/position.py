@@ -106,13 +106,112 @@ def score(samples: Any, mlp: Any, ground: GroundPlane) -> dict[str, Any]:
     return result
 
 
+#: a box whose bottom-centre's plan-view ray passes further than this from every obstacle's
+#: footprint is matched to none (a detection of something that is no obstacle)
+MATCH_GATE_M = 0.15
+#: how often the drive is sampled: the objects task's default rate (``[loop] objects_hz``)
+DRIVE_HZ = 5.0
+
+
+def true_floor_point(ray: tuple[float, float, float, float],
+                     footprints: list[Any]) -> tuple[int, tuple[float, float]] | None | str:
+    """The obstacle a box's bottom-centre looks at and the floor point its plan-view ``ray``
+    (x0, y0, dx, dy, robot frame) enters it at, as the dataset defines ``floor_m``: the
+    footprint the ray enters, else the one it passes within :data:`MATCH_GATE_M` (a chair
+    between its legs); ``None`` when there is none, ``"ambiguous"`` when there are several
+    (one obstacle in front of another along the ray: which one the box shows, the ray does not
+    say). ``footprints`` are robot-frame ``Shape2D``."""
+    from robot.learn.render import ray_footprint_point
+
+    ox, oy, dx, dy = ray
+    hits: list[tuple[int, tuple[float, float]]] = []
+    near: list[tuple[int, tuple[float, float]]] = []
+    for i, shape in enumerate(footprints):
+        px, py = ray_footprint_point(shape, ray)
+        along, off = (px - ox) * dx + (py - oy) * dy, abs((px - ox) * dy - (py - oy) * dx)
+        if along <= 0:
+            continue
+        if off < 1e-6:
+            hits.append((i, (px, py)))
+        elif off <= MATCH_GATE_M:
+            near.append((i, (px, py)))
+    found = hits or near
+    if not found:
+        return None
+    return found[0] if len(found) == 1 else "ambiguous"
+
+
+def evaluate_drive(path: Path, world: str, *, duration_s: float, seed: int) -> dict[str, Any]:
+    """Table 3 end to end along a simulated drive: the objects task's pipeline (the shipped
+    detector's boxes, the classifier, the MLP at ``path`` and the mathematical solution) on a
+    frame every 1 / :data:`DRIVE_HZ` s until the goal, each box scored against the floor point
+    of the obstacle it looks at (:func:`true_floor_point`, the simulator's obstacles where they
+    stood when the frame was taken)."""
+    from robot.app import ground_plane, object_finder
+    from robot.config import load_config
+    from robot.eval.place import drive_frames
+    from robot.learn.render import footprint_robot_frame, nominal_camera
+    from robot.perception.position import PositionModel
+    from robot.sim import body_from_config
+
+    cfg = load_config(None, overrides={"models.objects": "on"})
+    finder = object_finder(cfg, ground_plane(cfg))
+    assert finder is not None
+    finder.position = PositionModel.load(path)
+    camera = nominal_camera(body_from_config(cfg))
+    spec, frames = drive_frames(world, duration_s=duration_s, seed=seed, hz=DRIVE_HZ)
+    by_name = {ob.name: ob for ob in spec.obstacles}
+    mlp, geo, truth, agree = [], [], [], []
+    boxes = unmatched = ambiguous = cut = 0
+    for frame, state in frames:
+        pose = (state.x, state.y, state.yaw)
+        obstacles = [(by_name[o.name], (o.x, o.y)) for o in state.obstacles]
+        footprints = [footprint_robot_frame(ob, pose, at) for ob, at in obstacles]
+        for item in finder.find(frame).items:
+            boxes += 1
+            if item.floor_m is None or item.floor_geometric_m is None:
+                cut += 1
+                continue
+            x0, _y0, x1, y1 = item.bbox
+            ray = camera.floor_ray((x0 + x1) / 2, y1)
+            match = None if ray is None else true_floor_point(ray, footprints)
+            if match is None:
+                unmatched += 1
+                continue
+            if isinstance(match, str):
+                ambiguous += 1
+                continue
+            index, point = match
+            mlp.append(item.floor_m)
+            geo.append(item.floor_geometric_m)
+            truth.append(point)
+            agree.append(item.label == obstacles[index][0].cls)
+    if not truth:
+        raise UsageError(f"--world {world}: the drive gave no box matched to an obstacle before the goal")
+    t, m, g = (np.asarray(v, np.float64) for v in (truth, mlp, geo))
+    return {
+        "model": str(path), "data": f"drive on {spec.name}", "split": f"seed {seed}", "world": spec.name,
+        "seed": seed, "duration_s": duration_s, "hz": DRIVE_HZ, "frames": len(frames), "boxes": boxes,
+        "cut_by_border": cut, "unmatched": unmatched, "ambiguous": ambiguous, "samples": len(truth),
+        "mlp": _errors(m, t), "geometric": _errors(g, t),
+        "per_band": {
+            f"{lo:g}-{hi:g}m": {"mlp": _errors(m[k], t[k]), "geometric": _errors(g[k], t[k])}
+            for lo, hi in DISTANCE_BANDS_M
+            for k in [(t[:, 0] >= lo) & (t[:, 0] < hi)] if k.any()
+        },
+        "class_agreement": round(float(np.mean(agree)), 4),
+    }
+
+
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     from robot.inference import MODELS_DIR, OnnxModel
     from robot.learn.position import RANGE_X_M, RANGE_Y_M, load_samples
 
-    if args.data is None:
-        raise UsageError("`robot eval position` needs --data DIR (a robot dataset) or --data FILE.csv")
     path = Path(args.model) if args.model is not None else MODELS_DIR / "position.onnx"
+    if getattr(args, "world", None):
+        return evaluate_drive(path, args.world, duration_s=args.duration, seed=args.seed)
+    if args.data is None:
+        raise UsageError("`robot eval position` needs --data DIR (a robot dataset), --data FILE.csv or --world NAME")
     mlp = OnnxModel(path, threads=1)
     rng = mlp.card.preprocess.get("output_range", {})
     ranges = (tuple(rng.get("x_m", RANGE_X_M)), tuple(rng.get("y_m", RANGE_Y_M)))
@@ -128,6 +227,10 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
 def format_result(result: dict[str, Any]) -> str:
     rows = [f"position on {result['data']} ({result['split']} split, {result['samples']} boxes; paper 002 Table 3)",
             f"  {'model':<24} {'X err cm':>9} {'Y err cm':>9}"]
+    if "unmatched" in result:
+        rows.insert(1, f"  {result['frames']} frames, {result['boxes']} detected boxes: {result['cut_by_border']} cut by "
+                       f"the border, {result['unmatched']} on no obstacle, {result['ambiguous']} on several; classifier agrees with the obstacle's class "
+                       f"on {result['class_agreement']:.1%}")
     names = [("MLP", "mlp"), ("mathematical solution", "geometric"), ("  with the true camera", "geometric_true_camera")]
     for label, key in names:
         if key in result:

@@ -354,11 +354,12 @@ def sample_pose(spec: WorldSpec, body: RobotBody, rng: np.random.Generator,
 # ground truth of a frame
 
 
-def _footprint_robot_frame(ob: Obstacle, pose: tuple[float, float, float]) -> Shape2D:
-    """The obstacle's plan-view footprint in the robot frame."""
+def footprint_robot_frame(ob: Obstacle, pose: tuple[float, float, float], at: tuple[float, float] | None = None) -> Shape2D:
+    """The obstacle's plan-view footprint in the frame of the robot at ``pose`` (world x, y,
+    yaw); ``at`` is where the obstacle stands (default: its ``at``)."""
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)
-    shape = obstacle_shape(ob)
+    shape = obstacle_shape(ob, at)
     pts = tuple((c * (px - x) + s * (py - y), -s * (px - x) + c * (py - y)) for px, py in shape.points)
     return Shape2D(pts, shape.radius_m)
 
@@ -409,7 +410,7 @@ def _silhouette_area(ob: Obstacle, pose: tuple[float, float, float], cam: Camera
     and the image borders (points closer than 2 cm in depth are pushed to 2 cm)."""
     import cv2
 
-    shape = _footprint_robot_frame(ob, pose)
+    shape = footprint_robot_frame(ob, pose)
     if shape.radius_m > 0:
         (cx, cy), r = shape.points[0], shape.radius_m
         a = np.linspace(0, 2 * math.pi, 24, endpoint=False)
@@ -456,7 +457,7 @@ def frame_objects(spec: WorldSpec, geom_ids: np.ndarray, obstacle_geoms: dict[in
         cols = np.flatnonzero(mask.any(axis=0))
         x0, x1, y0, y1 = int(cols[0]), int(cols[-1]) + 1, int(rows[0]), int(rows[-1]) + 1
         ray = cam.floor_ray((x0 + x1) / 2, float(y1))
-        footprint = _footprint_robot_frame(ob, pose)
+        footprint = footprint_robot_frame(ob, pose)
         fx_m, fy_m = ray_footprint_point(footprint, ray) if ray is not None else footprint.points[0]
         u, v, _ = cam.project(np.array([fx_m]), np.array([fy_m]), np.array([0.0]))
         area = _silhouette_area(ob, pose, cam)
