@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from gpiozero.pins.mock import MockFactory, MockPWMPin
+
+from tests.worlds_fixture import ROOM
 
 #: the environment variable that turns the hardware tests on, and the value that does
 HW_TESTS_ENV = "ROBOT_HW_TESTS"
@@ -65,3 +68,11 @@ def _card_latency_measured_quickly(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr(robot.learn.common, "LATENCY_PAUSE_S", 0.0)
     monkeypatch.setattr(robot.learn.common, "LATENCY_IN_SUBPROCESS", False)
+
+
+@pytest.fixture
+def room(tmp_path: Path) -> Path:
+    """The closed-loop tests' world (:data:`tests.worlds_fixture.ROOM`) as a TOML file."""
+    path = tmp_path / "room.toml"
+    path.write_text(ROOM)
+    return path

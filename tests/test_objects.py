@@ -14,17 +14,10 @@ from robot.errors import UsageError
 from robot.inference import ModelError
 from robot.perception.objects import ObjectFinder, Objects, SeenObject
 from robot.sim import FaultWindow, SimOptions, run_sim
-from tests.test_closed_loop import ROOM, first_stop_after, wheels_at
+from tests.test_closed_loop import first_stop_after, wheels_at
 
 #: the test room's crate: 0.3 m square, pinned ahead of the robot on the tape
 CRATE_HALF_M = 0.15
-
-
-@pytest.fixture
-def room(tmp_path: Path) -> Path:
-    path = tmp_path / "room.toml"
-    path.write_text(ROOM)
-    return path
 
 
 def objects_config(tmp_path: Path, extra: str = "") -> Path:

@@ -231,7 +231,7 @@ def test_eval_position_along_a_drive_scores_the_detector_s_boxes_against_the_sim
     classifier and MLP) on a drive past a crate beside the tape; every box it scores is the
     crate, classified as a box, the mathematical solution within 10 cm of the simulator's point."""
     from robot.eval.position import evaluate, format_result
-    from tests.test_closed_loop import ROOM
+    from tests.worlds_fixture import ROOM
 
     world = tmp_path / "room.toml"
     world.write_text(ROOM.replace("at = [2.0, 2.6]", "at = [2.6, 1.95]"))
