@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--data", type=Path, default=None, help="models: the dataset (its test split is scored)")
     ev.add_argument("--model", type=Path, default=None, help="models: the ONNX file (default models/STAGE.onnx)")
+    from robot.learn.position import add_box_source
+
+    add_box_source(ev)
 
     bench = sub.add_parser("bench", help="measure the kernels, the detection stage, each model and the per-frame perception on this machine")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
@@ -163,6 +166,9 @@ def format_table(summary: dict) -> str:  # type: ignore[type-arg]
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if (args.boxes != "dataset" or args.detector is not None) and (args.stage != "position" or args.world):
+        raise UsageError("`--boxes` and `--detector` apply to `robot eval position --data DIR` only "
+                         "(a drive, --world, always takes the detector's boxes)")
     if args.config and not (args.stage == "place" and args.world):
         raise UsageError(f"`--config` applies to `robot eval place --world NAME` only; got it for `robot eval {args.stage}`"
                          + ("" if args.world else " without --world"))

@@ -243,3 +243,37 @@ def test_eval_position_along_a_drive_scores_the_detector_s_boxes_against_the_sim
     assert result["geometric"]["mean_err_x_cm"] < 10 and result["geometric"]["mean_err_y_cm"] < 5
     assert result["mlp"]["scored"] == result["samples"] and math.isfinite(result["mlp"]["mean_err_x_cm"])
     assert "on no obstacle" in format_result(result)
+
+
+def test_boxes_from_the_detector_pair_each_with_the_object_it_finds(tmp_path: Path) -> None:
+    """``--boxes detector``: a rendered dataset's boxes are the shipped detector's on its frames,
+    each paired (IoU >= 0.5) with the object it finds and that object's floor point; what it
+    misses and what it finds on no object are counted; the card's source names the detector."""
+    from robot.eval.detector import box_iou
+    from robot.learn.dataset import open_dataset
+    from robot.learn.position import DETECTOR_MATCH_IOU, box_detector, load_samples
+    from tests.dataset_fixture import write_tiny_dataset
+
+    data = write_tiny_dataset(tmp_path / "d", frames_per_world=6, augment=0.0)
+    own, _ = load_samples(data)
+    args = argparse.Namespace(boxes="detector", detector=None)
+    detected, source = load_samples(data, detector=box_detector(args))
+    assert source["boxes"]["from"].endswith("detector.onnx") and source["boxes"]["match_iou"] == DETECTOR_MATCH_IOU
+    test = detected["test"]
+    assert len(test) >= 3
+    assert {"not_detected", "detections_on_no_object"} <= set(test.dropped)
+    objects = [o for rec in open_dataset(data).frames("test") for o in rec.objects]
+    truth = np.asarray([o["bbox"] for o in objects], np.float64)
+    floors = np.asarray([o["floor_m"] for o in objects], np.float64)
+    for box, floor in zip(test.boxes, test.floor, strict=True):
+        best = int(np.argmax(box_iou(box, truth)[0]))
+        assert box_iou(box, truth)[0, best] >= DETECTOR_MATCH_IOU
+        assert np.allclose(floor, floors[best])
+    assert not np.array_equal(np.sort(test.boxes, axis=0), np.sort(own["test"].boxes, axis=0))  # not the dataset's
+    assert box_detector(argparse.Namespace(boxes="dataset", detector=None)) is None
+    with pytest.raises(UsageError, match="--detector needs --boxes detector"):
+        box_detector(argparse.Namespace(boxes="dataset", detector=tmp_path / "d.onnx"))
+    csv_file = tmp_path / "b.csv"
+    csv_file.write_text("x0,y0,x1,y1,image_w,image_h,floor_x_m,floor_y_m\n1,2,30,40,320,240,1,0\n")
+    with pytest.raises(UsageError, match="a CSV has no images"):
+        load_samples(csv_file, detector=box_detector(args))

@@ -205,7 +205,7 @@ def evaluate_drive(path: Path, world: str, *, duration_s: float, seed: int) -> d
 
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     from robot.inference import MODELS_DIR, OnnxModel
-    from robot.learn.position import RANGE_X_M, RANGE_Y_M, load_samples
+    from robot.learn.position import RANGE_X_M, RANGE_Y_M, box_detector, load_samples
 
     path = Path(args.model) if args.model is not None else MODELS_DIR / "position.onnx"
     if getattr(args, "world", None):
@@ -215,12 +215,13 @@ def evaluate(args: argparse.Namespace) -> dict[str, Any]:
     mlp = OnnxModel(path, threads=1)
     rng = mlp.card.preprocess.get("output_range", {})
     ranges = (tuple(rng.get("x_m", RANGE_X_M)), tuple(rng.get("y_m", RANGE_Y_M)))
-    splits, source = load_samples(args.data, seed=int(getattr(args, "seed", 0) or 0), ranges=ranges)
+    splits, source = load_samples(args.data, seed=int(getattr(args, "seed", 0) or 0), ranges=ranges,
+                                  detector=box_detector(args))
     test = splits["test"]
     if not len(test):
         raise UsageError(f"{args.data}: the test split has no object boxes not cut by the border")
-    result = {"model": str(path), "data": str(args.data), "split": "test", **score(test, mlp, geometric_for(source, args)),
-              "dropped": test.dropped}
+    result = {"model": str(path), "data": str(args.data), "split": "test", "boxes": source.get("boxes", "dataset"),
+              **score(test, mlp, geometric_for(source, args)), "dropped": test.dropped}
     return result
 
 

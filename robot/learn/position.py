@@ -87,12 +87,44 @@ def _keep(box: list[float], w: int, h: int, floor: list[float], ranges: tuple[tu
     return True
 
 
+#: a detection stands for the dataset object it overlaps at least this much (IoU)
+DETECTOR_MATCH_IOU = 0.5
+
+
+def detected_objects(detector: Any, rec: Any) -> tuple[list[tuple[list[float], dict[str, Any]]], int, int]:
+    """The detector's boxes on ``rec``'s image, each paired with the dataset object it finds
+    (IoU at least :data:`DETECTOR_MATCH_IOU`, greedily, the detector's best box first), the
+    count of objects no box found and of boxes that found no object."""
+    from robot.eval.detector import box_iou
+
+    boxes, _classes, _scores = detector.detect_arrays(np.ascontiguousarray(rec.rgb()[:, :, ::-1]))
+    objects = [o for o in rec.objects if "bbox" in o]
+    if not len(boxes) or not objects:
+        return [], len(objects), len(boxes)
+    iou = box_iou(boxes, np.asarray([o["bbox"] for o in objects], np.float64))
+    pairs: list[tuple[list[float], dict[str, Any]]] = []
+    taken: set[int] = set()
+    for i in range(len(boxes)):
+        free = [j for j in range(len(objects)) if j not in taken]
+        j = max(free, key=lambda k: iou[i, k]) if free else -1
+        if j >= 0 and iou[i, j] >= DETECTOR_MATCH_IOU:
+            taken.add(j)
+            pairs.append(([float(v) for v in boxes[i]], objects[j]))
+    return pairs, len(objects) - len(pairs), len(boxes) - len(pairs)
+
+
 def load_samples(
-    data: Path, *, seed: int = 0, ranges: tuple[tuple[float, float], ...] = (RANGE_X_M, RANGE_Y_M)
+    data: Path, *, seed: int = 0, ranges: tuple[tuple[float, float], ...] = (RANGE_X_M, RANGE_Y_M),
+    detector: Any = None,
 ) -> tuple[dict[str, Samples], dict[str, Any]]:
-    """The samples of each split and a description of the source (for the card)."""
+    """The samples of each split and a description of the source (for the card). With
+    ``detector`` (a :class:`robot.perception.detector.Detector`) a rendered dataset's boxes
+    are the detector's on each frame, each paired with the floor point of the object it finds
+    (:func:`detected_objects`), as the robot gets them; otherwise the dataset's own."""
     data = Path(data)
     if data.is_file() and data.suffix.lower() == ".csv":
+        if detector is not None:
+            raise UsageError(f"--data {data}: --boxes detector needs a rendered dataset (a CSV has no images)")
         return _load_csv(data, seed, ranges)
     from robot.learn.dataset import FORMAT, open_dataset
 
@@ -107,9 +139,15 @@ def load_samples(
                 dropped["geometric_augment"] = dropped.get("geometric_augment", 0) + len(rec.objects)
                 continue
             w, h = int(rec.camera.get("width", cam.get("width", 0))), int(rec.camera.get("height", cam.get("height", 0)))
-            for obj in rec.objects:
+            if detector is not None:
+                found, missed, spurious = detected_objects(detector, rec)
+                dropped["not_detected"] = dropped.get("not_detected", 0) + missed
+                dropped["detections_on_no_object"] = dropped.get("detections_on_no_object", 0) + spurious
+            else:
+                found = [(obj.get("bbox"), obj) for obj in rec.objects]
+            for detected_box, obj in found:
                 try:
-                    box = [float(v) for v in obj["bbox"]]
+                    box = [float(v) for v in detected_box]
                     floor = [float(v) for v in obj["floor_m"]]
                 except (KeyError, TypeError, ValueError) as exc:
                     raise UsageError(f"{rec.episode / 'index.jsonl'}: frame {rec.frame!r}: object needs `bbox` "
@@ -120,6 +158,8 @@ def load_samples(
         out[split] = _samples(rows, dropped)
     source = {"path": str(data), "format": FORMAT, "hash": dataset.meta.get("hash"),
               "splits": dataset.meta.get("splits", {}), "camera": cam}
+    if detector is not None:
+        source["boxes"] = {"from": str(detector.model.path), "match_iou": DETECTOR_MATCH_IOU}
     return out, source
 
 
@@ -169,6 +209,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"forward floor range of the outputs in m (default {RANGE_X_M[0]} {RANGE_X_M[1]})")
     parser.add_argument("--range-y", type=float, nargs=2, default=list(RANGE_Y_M), metavar=("LO", "HI"),
                         help=f"leftward floor range of the outputs in m (default {RANGE_Y_M[0]} {RANGE_Y_M[1]})")
+    add_box_source(parser)
+
+
+def add_box_source(parser: argparse.ArgumentParser) -> None:
+    """``--boxes`` and ``--detector``: where a rendered dataset's boxes come from."""
+    parser.add_argument("--boxes", choices=("dataset", "detector"), default="dataset",
+                        help="a rendered dataset's boxes: its own (default) or the detector's on its frames, "
+                             "paired with the objects they find (IoU >= 0.5)")
+    parser.add_argument("--detector", type=Path, default=None,
+                        help="with --boxes detector: the detector's ONNX file (default models/detector.onnx)")
+
+
+def box_detector(args: argparse.Namespace) -> Any:
+    """The detector ``--boxes detector`` names, or ``None``."""
+    if getattr(args, "boxes", "dataset") != "detector":
+        if getattr(args, "detector", None) is not None:
+            raise UsageError("--detector needs --boxes detector")
+        return None
+    from robot.inference import MODELS_DIR
+    from robot.perception.detector import Detector
+
+    return Detector.load(args.detector if args.detector is not None else MODELS_DIR / "detector.onnx")
 
 
 def build_mlp(ranges: tuple[tuple[float, float], ...], dropout: float, features: np.ndarray | None = None) -> Any:
@@ -223,7 +285,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError(f"{flag} must be at least 1; got {value}")
     if not 0.0 <= args.dropout < 1.0:
         raise UsageError(f"--dropout must be in [0, 1); got {args.dropout}")
-    splits, source = load_samples(args.data, seed=args.seed, ranges=ranges)
+    splits, source = load_samples(args.data, seed=args.seed, ranges=ranges, detector=box_detector(args))
     if len(splits["train"]) < 2 or len(splits["val"]) < 1:
         raise UsageError(f"{args.data}: position needs at least 2 training and 1 validation boxes not cut by the border; "
                          f"found {len(splits['train'])} and {len(splits['val'])}")
