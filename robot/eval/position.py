@@ -11,6 +11,11 @@ true per-frame camera (``geometric_true_camera``), which separates what the jitt
 what the box-bottom-is-the-contact assumption costs. ``per_band`` gives both errors per band
 of true forward distance (:data:`DISTANCE_BANDS_M`): one image row covers about d^2 / (h f) of
 floor, so the error grows with the square of the range.
+
+With ``--boxes detector`` the boxes are the detector's on the dataset's frames, each paired
+with the object it finds (:func:`robot.learn.position.detected_objects`), as paper 002 feeds its
+MLP. ``--world NAME`` scores the firmware's objects pipeline end to end along a simulated drive
+instead (:func:`evaluate_drive`), against the simulator's obstacles.
 """
 
 from __future__ import annotations
@@ -109,6 +114,8 @@ def score(samples: Any, mlp: Any, ground: GroundPlane) -> dict[str, Any]:
 #: a box whose bottom-centre's plan-view ray passes further than this from every obstacle's
 #: footprint is matched to none (a detection of something that is no obstacle)
 MATCH_GATE_M = 0.15
+#: what :func:`true_floor_point` says of a ray that meets several obstacles
+AMBIGUOUS = "ambiguous"
 #: how often the drive is sampled: the objects task's default rate (``[loop] objects_hz``)
 DRIVE_HZ = 5.0
 
@@ -118,7 +125,7 @@ def true_floor_point(ray: tuple[float, float, float, float],
     """The obstacle a box's bottom-centre looks at and the floor point its plan-view ``ray``
     (x0, y0, dx, dy, robot frame) enters it at, as the dataset defines ``floor_m``: the
     footprint the ray enters, else the one it passes within :data:`MATCH_GATE_M` (a chair
-    between its legs); ``None`` when there is none, ``"ambiguous"`` when there are several
+    between its legs); ``None`` when there is none, :data:`AMBIGUOUS` when there are several
     (one obstacle in front of another along the ray: which one the box shows, the ray does not
     say). ``footprints`` are robot-frame ``Shape2D``."""
     from robot.learn.render import ray_footprint_point
@@ -138,7 +145,7 @@ def true_floor_point(ray: tuple[float, float, float, float],
     found = hits or near
     if not found:
         return None
-    return found[0] if len(found) == 1 else "ambiguous"
+    return found[0] if len(found) == 1 else AMBIGUOUS
 
 
 def evaluate_drive(path: Path, world: str, *, duration_s: float, seed: int) -> dict[str, Any]:
@@ -178,7 +185,7 @@ def evaluate_drive(path: Path, world: str, *, duration_s: float, seed: int) -> d
             if match is None:
                 unmatched += 1
                 continue
-            if isinstance(match, str):
+            if match == AMBIGUOUS:
                 ambiguous += 1
                 continue
             index, point = match
@@ -229,9 +236,9 @@ def format_result(result: dict[str, Any]) -> str:
     rows = [f"position on {result['data']} ({result['split']} split, {result['samples']} boxes; paper 002 Table 3)",
             f"  {'model':<24} {'X err cm':>9} {'Y err cm':>9}"]
     if "unmatched" in result:
-        rows.insert(1, f"  {result['frames']} frames, {result['boxes']} detected boxes: {result['cut_by_border']} cut by "
-                       f"the border, {result['unmatched']} on no obstacle, {result['ambiguous']} on several; classifier agrees with the obstacle's class "
-                       f"on {result['class_agreement']:.1%}")
+        rows.insert(1, f"  {result['frames']} frames, {result['boxes']} detected boxes: {result['cut_by_border']} "
+                       f"cut by the border, {result['unmatched']} on no obstacle, {result['ambiguous']} on several; "
+                       f"the classifier gives the obstacle's class to {result['class_agreement']:.1%}")
     names = [("MLP", "mlp"), ("mathematical solution", "geometric"), ("  with the true camera", "geometric_true_camera")]
     for label, key in names:
         if key in result:
