@@ -40,7 +40,7 @@ def test_the_objects_task_finds_the_crate_ahead_with_its_class_and_floor_point(r
     """A crate pinned 1.2 m ahead, which the robot then drives up to: at 5 Hz the task boxes it,
     the classifier calls it a box, and the mathematical solution puts its near face where the
     simulator has it within 5 cm forward and across; the MLP within 10 cm while the face is 0.6 m
-    or more away (nearer, where the crate fills the frame's height, it errs by up to 22 cm:
+    or more away (nearer, where the crate fills the frame's height, it errs by up to 21 cm:
     docs/models.md). Recorded on ``objects``, the latest on the board."""
     pinned: list[float] = []
 
