@@ -38,6 +38,8 @@ from robot.safety import Safety, TaskHealth
 from robot.state import Board, Command, SafetyVerdict
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     from robot.perception.objects import ObjectFinder
     from robot.perception.place import PlaceClassifier, RoomFilter
     from robot.state import Frame
@@ -102,9 +104,10 @@ def place_classifier(cfg: Config) -> PlaceClassifier | None:
     return PlaceClassifier(OnnxModel(model_path(cfg, "place"), threads=cfg.models.threads))
 
 
-def object_finder(cfg: Config, ground: GroundPlane) -> ObjectFinder | None:
-    """The detector, classifier and position MLP when ``[models] objects = "on"`` (a missing
-    or mis-shaped model stops start-up naming the file), else ``None``."""
+def object_finder(cfg: Config, ground: GroundPlane, *, position: Path | None = None) -> ObjectFinder | None:
+    """The detector, classifier and position MLP (``position``, default the configured one)
+    when ``[models] objects = "on"`` (a missing or mis-shaped model stops start-up naming the
+    file), else ``None``."""
     if cfg.models.objects != "on":
         return None
     from robot.inference import OnnxModel, model_path
@@ -117,7 +120,7 @@ def object_finder(cfg: Config, ground: GroundPlane) -> ObjectFinder | None:
     return ObjectFinder(
         Detector.load(model_path(cfg, "detector"), threads=threads),
         ObstacleClassifier(OnnxModel(model_path(cfg, "classifier"), threads=threads)),
-        PositionModel.load(model_path(cfg, "position"), threads=threads),
+        PositionModel.load(position if position is not None else model_path(cfg, "position"), threads=threads),
         ground,
     )
 

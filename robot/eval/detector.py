@@ -45,27 +45,35 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
+def greedy_assign(iou: np.ndarray, iou_threshold: float, ignore: np.ndarray | None = None) -> np.ndarray:
+    """COCO's greedy assignment on an IoU matrix (detections in rows, by descending score, and
+    objects in columns): per detection the index of the object it takes, the free one it
+    overlaps most at ``iou_threshold`` or more (objects in ``ignore`` are never taken), or -1."""
+    n, m = iou.shape
+    assigned = np.full(n, -1, np.int64)
+    taken = np.zeros(m, bool) if ignore is None else np.asarray(ignore, bool).copy()
+    for i in range(n):
+        best, best_iou = -1, iou_threshold - 1e-10
+        for j in range(m):
+            if taken[j] or iou[i, j] < best_iou:
+                continue
+            best, best_iou = j, iou[i, j]
+        if best >= 0:
+            taken[best], assigned[i] = True, best
+    return assigned
+
+
 def match(det_boxes: np.ndarray, det_scores: np.ndarray, gt_boxes: np.ndarray, gt_ignore: np.ndarray,
           iou_threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """COCO's greedy matching in one image and class: per detection (in the given order, which
     must be by descending score) True if a true positive, and a mask of detections that matched
     only an ignored object (left out of the count)."""
     n = len(det_boxes)
-    tp, skip = np.zeros(n, bool), np.zeros(n, bool)
     if not len(gt_boxes):
-        return tp, skip
+        return np.zeros(n, bool), np.zeros(n, bool)
     iou = box_iou(det_boxes, gt_boxes)
-    taken = np.zeros(len(gt_boxes), bool)
-    for i in range(n):
-        best, best_iou = -1, iou_threshold - 1e-10
-        for j in range(len(gt_boxes)):
-            if taken[j] or gt_ignore[j] or iou[i, j] < best_iou:
-                continue
-            best, best_iou = j, iou[i, j]
-        if best >= 0:
-            taken[best], tp[i] = True, True
-        elif (gt_ignore & (iou[i] >= iou_threshold - 1e-10)).any():
-            skip[i] = True
+    tp = greedy_assign(iou, iou_threshold, gt_ignore) >= 0
+    skip = ~tp & (np.asarray(gt_ignore, bool)[None, :] & (iou >= iou_threshold - 1e-10)).any(axis=1)
     return tp, skip
 
 

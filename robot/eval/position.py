@@ -158,13 +158,11 @@ def evaluate_drive(path: Path, world: str, *, duration_s: float, seed: int) -> d
     from robot.config import load_config
     from robot.eval.place import drive_frames
     from robot.learn.render import footprint_robot_frame, nominal_camera
-    from robot.perception.position import PositionModel
     from robot.sim import body_from_config
 
     cfg = load_config(None, overrides={"models.objects": "on"})
-    finder = object_finder(cfg, ground_plane(cfg))
+    finder = object_finder(cfg, ground_plane(cfg), position=path)
     assert finder is not None
-    finder.position = PositionModel.load(path)
     camera = nominal_camera(body_from_config(cfg))
     spec, frames = drive_frames(world, duration_s=duration_s, seed=seed, hz=DRIVE_HZ)
     by_name = {ob.name: ob for ob in spec.obstacles}

@@ -90,11 +90,17 @@ class FrameRecord:
         holds (position training leaves such frames out)."""
         return bool(self.augment.get("geometric", False))
 
+    def bgr(self) -> np.ndarray:
+        """(H, W, 3) uint8 in OpenCV's B, G, R order, as the camera gives frames."""
+        import cv2
+
+        return _read_png(self.rgb_path, cv2.IMREAD_COLOR)
+
     def rgb(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
         import cv2
 
-        return cv2.cvtColor(_read_png(self.rgb_path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(self.bgr(), cv2.COLOR_BGR2RGB)
 
     def labels(self) -> np.ndarray:
         """(H, W) uint8 label ids."""

@@ -95,21 +95,14 @@ def detected_objects(detector: Any, rec: Any) -> tuple[list[tuple[list[float], d
     """The detector's boxes on ``rec``'s image, each paired with the dataset object it finds
     (IoU at least :data:`DETECTOR_MATCH_IOU`, greedily, the detector's best box first), the
     count of objects no box found and of boxes that found no object."""
-    from robot.eval.detector import box_iou
+    from robot.eval.detector import box_iou, greedy_assign
 
-    boxes, _classes, _scores = detector.detect_arrays(np.ascontiguousarray(rec.rgb()[:, :, ::-1]))
+    boxes, _classes, _scores = detector.detect_arrays(rec.bgr())
     objects = [o for o in rec.objects if "bbox" in o]
     if not len(boxes) or not objects:
         return [], len(objects), len(boxes)
-    iou = box_iou(boxes, np.asarray([o["bbox"] for o in objects], np.float64))
-    pairs: list[tuple[list[float], dict[str, Any]]] = []
-    taken: set[int] = set()
-    for i in range(len(boxes)):
-        free = [j for j in range(len(objects)) if j not in taken]
-        j = max(free, key=lambda k: iou[i, k]) if free else -1
-        if j >= 0 and iou[i, j] >= DETECTOR_MATCH_IOU:
-            taken.add(j)
-            pairs.append(([float(v) for v in boxes[i]], objects[j]))
+    assigned = greedy_assign(box_iou(boxes, np.asarray([o["bbox"] for o in objects], np.float64)), DETECTOR_MATCH_IOU)
+    pairs = [([float(v) for v in box], objects[j]) for box, j in zip(boxes, assigned, strict=True) if j >= 0]
     return pairs, len(objects) - len(pairs), len(boxes) - len(pairs)
 
 
