@@ -268,6 +268,43 @@ class ModelsConfig:
 
 
 @dataclass(frozen=True)
+class TrackConfig:
+    """The objects task's global-nearest-neighbour tracker (paper 001; docs/models.md)."""
+
+    #: squared Mahalanobis distance a box may lie from a track (chi-square, 2 dof: 9.21 is 99 %)
+    gate: float = field(default=9.21, metadata=_num(1.0, 100.0))
+    #: a box with this share of its area inside a larger box at the same floor point is a part
+    #: of that one's obstacle (the detector may box a chair whole and one side apart)
+    part_of: float = field(default=0.7, metadata=_num(0.0, 1.0))
+    #: measurements that confirm a track
+    confirm_hits: int = field(default=3, metadata=_num(1, 100))
+    #: updates in a row a track may be missed while in view before it is dropped
+    max_missed: int = field(default=3, metadata=_num(1, 100))
+    #: a box this near the image's sides or bottom is taken for cut by the border and not
+    #: measured, and a track whose floor point is this near them counts no miss
+    view_margin_px: int = field(default=8, metadata=_num(0, 1000, unit="px"))
+    #: a track not measured for this long is dropped (in view or not)
+    max_coast_s: float = field(default=2.0, metadata=_num(0.1, 60.0, unit="s"))
+    #: a track whose position is no better known than this is dropped
+    max_sigma_m: float = field(default=1.0, metadata=_num(0.05, 10.0, unit="m"))
+    #: the constant-velocity model's white-noise acceleration (a walker speeding up, turning)
+    accel_m_s2: float = field(default=0.3, metadata=_num(0.01, 20.0, unit="m/s^2"))
+    #: a new track's speed uncertainty
+    initial_speed_sigma_m_s: float = field(default=1.0, metadata=_num(0.01, 10.0, unit="m/s"))
+    #: a floor point's error along the line of sight: this plus `range_sigma_frac` of its distance
+    range_sigma_m: float = field(default=0.02, metadata=_num(0.0, 1.0, unit="m"))
+    range_sigma_frac: float = field(default=0.11, metadata=_num(0.0, 1.0))
+    #: a floor point's error across the line of sight, as an angle
+    bearing_sigma_rad: float = field(default=0.03, metadata=_num(0.0, 0.5, unit="rad"))
+    #: nearer than this the track takes the mathematical solution's floor point, beyond it the MLP's
+    geometry_below_m: float = field(default=1.0, metadata=_num(0.0, 10.0, unit="m"))
+    #: a confirmed track faster than this, and whose velocity's squared Mahalanobis distance from
+    #: standing still is over `moving_gate` (chi-square, 2 dof: 5.99 is 95 %), is `moving`
+    moving_speed_m_s: float = field(default=0.15, metadata=_num(0.0, 5.0, unit="m/s"))
+    moving_gate: float = field(default=5.99, metadata=_num(0.0, 100.0))
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -278,6 +315,7 @@ class Config:
     drivers: DriversConfig = field(default_factory=DriversConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
     models: ModelsConfig = field(default_factory=ModelsConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
 
     def replace(self, section: str, **changes: Any) -> Config:
         return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})
