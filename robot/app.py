@@ -40,8 +40,9 @@ from robot.state import Board, Command, SafetyVerdict
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from robot.perception.objects import ObjectFinder
+    from robot.perception.objects import ObjectFinder, Objects
     from robot.perception.place import PlaceClassifier, RoomFilter
+    from robot.perception.tracking import GnnTracker, Tracks
     from robot.state import Frame
 
 log = logging.getLogger(__name__)
@@ -160,6 +161,11 @@ class Firmware:
 
             self.place_filter = RoomFilter(self.place.classes, cfg.models.place_dwell_s)
         self.objects = object_finder(cfg, ground)
+        self.object_tracker: GnnTracker | None = None
+        if self.objects is not None:
+            from robot.perception.tracking import GnnTracker
+
+            self.object_tracker = GnnTracker(ground, cfg.track)
         self.detector = ObstacleDetector(
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
         )
@@ -278,10 +284,21 @@ class Firmware:
         if self.objects is None or frame is None or frame.seq == self._last_objects_seq:
             return
         self._last_objects_seq = frame.seq
-        found = await self.runtime.compute("objects", self.objects.find, frame)
+        # the tracks are kept in the odometry frame: the pose the frame was taken at
+        pose = self.odometry.pose_at(frame.t) or self.odometry.pose
+        found, tracks = await self.runtime.compute("objects", self._find_and_track, frame, pose)
         self.board.objects = found
+        self.board.tracks = tracks
         tick.input_age("frame", self.runtime.now() - frame.t)
         self.recorder.write("objects", found.t, found)
+        self.recorder.write("tracks", found.t, tracks)
+
+    def _find_and_track(self, frame: Frame, pose: tuple[float, float, float]) -> tuple[Objects, Tracks]:
+        """The objects job, in the compute pool: the three models on the frame, then the
+        tracker (only this job touches it, and the task awaits one job before the next)."""
+        assert self.objects is not None and self.object_tracker is not None
+        found = self.objects.find(frame)
+        return found, self.object_tracker.update(found, pose)
 
     async def _detect_step(self, tick: Tick) -> None:
         frame = self.board.frame

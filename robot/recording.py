@@ -75,6 +75,7 @@ TOPICS: dict[str, str] = {
     "pose": "/pose",
     "place": "/place",
     "objects": "/objects",
+    "tracks": "/tracks",
 }
 #: the topic the obstacle mask goes to (written with ``obstacles``)
 MASK_TOPIC = "/detections/mask"

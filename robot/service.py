@@ -82,6 +82,18 @@ def _objects_status(objects: Any) -> list[dict[str, Any]] | None:
     ]
 
 
+def _tracks_status(tracks: Any) -> list[dict[str, Any]] | None:
+    """The confirmed tracks by id, class, floor point and velocity, for the status line;
+    ``None`` while the objects task is off or has not run."""
+    if tracks is None:
+        return None
+    return [
+        {"id": t.id, "label": t.label, "x_m": round(t.floor_m[0], 2), "y_m": round(t.floor_m[1], 2),
+         "vx_m_s": round(t.velocity_m_s[0], 2), "vy_m_s": round(t.velocity_m_s[1], 2), "moving": t.moving}
+        for t in tracks.confirmed
+    ]
+
+
 class RequestError(UsageError):
     """A request the service refuses; the message goes back to the client, the service goes on."""
 
@@ -289,6 +301,7 @@ class Service:
             "range_state": reading.state.value if reading is not None else None,
             "room": board.place.place if board.place is not None else None,
             "objects": _objects_status(board.objects),
+            "tracks": _tracks_status(board.tracks),
             "safety": list(board.verdict.reasons) if board.verdict is not None else [],
             "tasks": tasks,
             "overruns": sum(t.stats.overruns for t in fw.loop.tasks.values()),

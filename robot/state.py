@@ -98,6 +98,8 @@ class Board:
     place: Any = None
     #: the detector, classifier and position MLP's latest result (robot.perception.objects.Objects)
     objects: Any = None
+    #: the tracker's tracks after the latest objects (robot.perception.tracking.Tracks)
+    tracks: Any = None
     #: distance travelled (integrated commanded speed) since the start
     odometry_m: float = 0.0
     #: ``odometry_m`` when ``last_valid_range`` arrived

@@ -73,6 +73,57 @@ def test_the_objects_task_finds_the_crate_ahead_with_its_class_and_floor_point(r
         checked += 1
     assert checked >= 15
 
+    # the tracker: one confirmed track on the crate from its third frame, where it stands
+    tracks = run.recorder.get("tracks")
+    assert [t for t, _ in tracks] == [t for t, _ in found]
+    assert run.firmware.board.tracks is tracks[-1][1]
+    ids = set()
+    for t, frame_tracks in tracks:
+        if t < 1.2:  # pinned at 0.5 s, confirmed at the third frame that sees it
+            continue
+        _, x, y, _yaw, *_ = run.truth[bisect.bisect_right(times, t) - 1]
+        (track,) = frame_tracks.confirmed
+        ids.add(track.id)
+        near_x, across = pinned[0] - CRATE_HALF_M - x, pinned[1] - y
+        assert track.label == "box" and not track.moving, track
+        assert abs(track.floor_m[0] - near_x) < 0.10 and abs(track.floor_m[1] - across) < 0.05, (t, track, near_x)
+    assert len(ids) == 1
+
+
+def test_the_tracker_follows_a_crate_crossing_ahead_with_its_own_velocity(room: Path, tmp_path: Path) -> None:
+    """A crate slides across the tape 1.6 m ahead at 0.4 m/s while the robot drives at it: the
+    firmware's tracker, on its dead-reckoned odometry (the motors trimmed as `robot calibrate`
+    trims them: the simulated right wheel runs 4 % fast), keeps one confirmed track on it, gives
+    its velocity over the floor (the robot's own motion taken out) within 0.12 m/s in every
+    frame that measures it from its fourth on, and flags it moving."""
+    speed, start = 0.4, {}
+
+    def mover(k: int):  # type: ignore[no-untyped-def]
+        def move(world) -> None:  # type: ignore[no-untyped-def]
+            if not start:
+                x, y, _yaw = world.pose()
+                start.update(x=x + 1.6 + CRATE_HALF_M, y=y - 0.8)
+            world.pin_obstacle("crate", start["x"], start["y"] + speed * 0.05 * k)
+        return move
+
+    events = [(0.5 + 0.05 * k, mover(k)) for k in range(80)]  # 4 s across, 1.6 m
+    run = drive(room, objects_config(tmp_path, "[robot]\ntrim_right = 0.9615\n"), 4.5, events)
+    moving, ids = [], set()
+    times = [s[0] for s in run.truth]
+    for t, frame_tracks in run.recorder.get("tracks"):
+        (track,) = [track for track in frame_tracks.confirmed if track.label == "box"] or [None]
+        if track is None:
+            continue
+        ids.add(track.id)
+        if track.hits < 4 or track.unseen_s > 0:
+            continue
+        _, _x, _y, yaw, *_ = run.truth[bisect.bisect_right(times, t) - 1]
+        vx, vy = track.velocity_m_s  # robot axes; the robot's yaw is near 0 on the straight tape
+        assert abs(yaw) < 0.1 and abs(vx) < 0.12 and abs(vy - speed) < 0.12, (t, track)
+        moving.append(track.moving)
+    assert len(moving) >= 6 and sum(moving) >= len(moving) - 1, moving
+    assert len(ids) == 1
+
 
 def test_the_robot_drives_on_when_the_objects_task_dies(room: Path, tmp_path: Path) -> None:
     """Nothing steers on the objects: a dead objects task leaves them stale and the robot
@@ -117,3 +168,15 @@ def test_the_firmware_warms_the_three_sessions_and_the_status_lists_the_obstacle
     assert status == [{"label": "box", "x_m": 1.23, "y_m": -0.46}, {"label": "chair", "x_m": None, "y_m": None}]
     assert json.loads(json.dumps(status)) == status
     assert _objects_status(None) is None
+
+    from robot.perception.tracking import Track, Tracks
+    from robot.service import _tracks_status
+
+    tracks = Tracks(1.0, (
+        Track(3, "person", (1.234, 0.5), (0.012, -0.61), 0.2, 7, 1.4, 0.0, True, True),
+        Track(4, "box", (2.0, 0.1), (0.0, 0.0), 0.3, 1, 0.0, 0.0, False, False),
+    ))  # fmt: skip
+    assert _tracks_status(tracks) == [
+        {"id": 3, "label": "person", "x_m": 1.23, "y_m": 0.5, "vx_m_s": 0.01, "vy_m_s": -0.61, "moving": True}
+    ]
+    assert _tracks_status(None) is None
