@@ -17,6 +17,8 @@ log = logging.getLogger("robot")
 #: ``robot eval MODEL``: each in ``robot.eval.<MODEL>`` with ``evaluate(args) -> dict`` and
 #: ``format_result(dict) -> str``
 EVAL_MODELS: tuple[str, ...] = ("place", "classifier", "segment", "position", "detector")
+#: ``robot eval STAGE`` beside the models, the same way: the objects task's tracker on a drive
+EVAL_MODULES: tuple[str, ...] = (*EVAL_MODELS, "tracking")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -65,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print summary.json to stdout")
 
     ev = sub.add_parser("eval", help="measure a perception stage on a dataset or simulated drives")
-    ev.add_argument("stage", choices=("detection", *EVAL_MODELS), help="what to evaluate")
+    ev.add_argument("stage", choices=("detection", *EVAL_MODULES), help="what to evaluate")
     where = ev.add_mutually_exclusive_group()
     where.add_argument("--dataset", type=Path, help="a folder in CDnet layout (input/, groundtruth/, ROI.bmp, temporalROI.txt)")
     where.add_argument("--world", help="simulated drives on this world (bundled name, generated:N or TOML path)")
@@ -74,8 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--duration", type=_positive_float("--duration"), default=40.0, help="sim seconds per drive (--world)")
     ev.add_argument("--seed", type=int, default=0, help="seed of the simulated drive (--world)")
     ev.add_argument("--config", type=Path, action="append", default=None, metavar="FILE",
-                    help="place --world: config TOML over the defaults for the drive, [loop] place_hz and "
-                         "[models] place_dwell_s (repeatable, layered)")
+                    help="place and tracking --world: config TOML over the defaults for the drive, [loop] place_hz and "
+                         "[models] place_dwell_s, [track] (repeatable, layered)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--data", type=Path, default=None, help="models: the dataset (its test split is scored)")
     ev.add_argument("--model", type=Path, default=None, help="models: the ONNX file (default models/STAGE.onnx)")
@@ -169,10 +171,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if (args.boxes != "dataset" or args.detector is not None) and (args.stage != "position" or args.world):
         raise UsageError("`--boxes` and `--detector` apply to `robot eval position --data DIR` only "
                          "(a drive, --world, always takes the detector's boxes)")
-    if args.config and not (args.stage == "place" and args.world):
-        raise UsageError(f"`--config` applies to `robot eval place --world NAME` only; got it for `robot eval {args.stage}`"
+    if args.config and not (args.stage in ("place", "tracking") and args.world):
+        raise UsageError("`--config` applies to `robot eval place --world NAME` and `robot eval tracking --world NAME` "
+                         f"only; got it for `robot eval {args.stage}`"
                          + ("" if args.world else " without --world"))
-    if args.stage in EVAL_MODELS:
+    if args.stage in EVAL_MODULES:
         import importlib
 
         module = importlib.import_module(f"robot.eval.{args.stage}")
