@@ -191,3 +191,29 @@ def test_eval_tracking_scores_the_firmwares_tracks_along_a_drive(tmp_path: Path,
     assert result["moving"]["standing_frames"] >= 15 and result["moving"]["standing_flagged"] == 0.0
     assert main(["eval", "tracking", "--data", str(tmp_path)]) == 2
     assert "`robot eval tracking` needs --world NAME" in capsys.readouterr().err
+
+
+def test_the_objects_and_tracks_round_trip_through_the_recording_with_their_schemas(tmp_path: Path) -> None:
+    from robot.recording import McapRecorder
+    from tests.test_recording import check_schema, official_messages, validate
+
+    tracker = GnnTracker(GROUND, TrackConfig())
+    with McapRecorder(tmp_path, blocking=True) as rec:
+        for k in range(3):  # a person standing 1.5 m ahead of where the robot started
+            found = Objects(1.0 + k * DT, (seen((1.5 - 0.1 * k, 0.1), "person"),))
+            rec.write("objects", found.t, found)
+            rec.write("tracks", found.t, tracker.update(found, (0.1 * k, 0.0, 0.0)))
+    [path] = rec.files
+    bodies: dict[str, list[dict]] = {}
+    for schema, channel, message in official_messages(path):
+        body, doc = json.loads(message.data), json.loads(schema.data)
+        check_schema(doc)
+        validate(body, doc)
+        bodies.setdefault(channel.topic, []).append(body)
+        assert schema.name == {"/objects": "robot.Objects", "/tracks": "robot.Tracks"}[channel.topic]
+    last = bodies["/tracks"][-1]
+    assert len(bodies["/objects"]) == len(bodies["/tracks"]) == 3
+    assert last["pose"] == [0.2, 0.0, 0.0] and last["measurements"] == 1
+    (track,) = last["items"]
+    assert track["confirmed"] and track["label"] == "person" and track["hits"] == 3
+    assert track["floor_m"] == pytest.approx([1.3, 0.1], abs=1e-6)
