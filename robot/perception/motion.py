@@ -63,6 +63,13 @@ def floor_homography(ground: GroundPlane, motion: PlanarMotion) -> np.ndarray:
     return f @ motion.matrix() @ np.linalg.inv(f)
 
 
+def compose(pose: tuple[float, float, float], motion: PlanarMotion) -> tuple[float, float, float]:
+    """``pose`` (x, y, yaw) followed by ``motion`` (made in the frame of ``pose``)."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    return (x + c * motion.dx_m - s * motion.dy_m, y + s * motion.dx_m + c * motion.dy_m, th + motion.dtheta_rad)
+
+
 class Odometry:
     """Dead reckoning from the commanded speeds, with the motors' response lag.
 

@@ -31,8 +31,9 @@ Point = tuple[float, float]
 @dataclass(frozen=True, slots=True)
 class SeenObject:
     """One box of a frame: the detector's class and score, the classifier's class and
-    probability for its crop, and its floor point (x forward, y left, metres, robot frame) from
-    the MLP and from the mathematical solution."""
+    probability for its crop, its floor point (x forward, y left, metres, robot frame) from
+    the MLP and from the mathematical solution, and its speed across the line of sight from
+    the optical flow when it was measured."""
 
     bbox: tuple[float, float, float, float]
     detector_label: str
@@ -42,6 +43,9 @@ class SeenObject:
     probability: float
     floor_m: Point | None
     floor_geometric_m: Point | None
+    #: the object's own speed across the line of sight, m/s, positive to the left, from the
+    #: optical flow since the task's previous frame (robot.perception.flow); None unmeasured
+    flow_across_m_s: float | None = None
 
     @property
     def is_obstacle(self) -> bool:
