@@ -298,10 +298,18 @@ class TrackConfig:
     bearing_sigma_rad: float = field(default=0.03, metadata=_num(0.0, 0.5, unit="rad"))
     #: nearer than this the track takes the mathematical solution's floor point, beyond it the MLP's
     geometry_below_m: float = field(default=1.0, metadata=_num(0.0, 10.0, unit="m"))
-    #: a confirmed track faster than this, and whose velocity's squared Mahalanobis distance from
-    #: standing still is over `moving_gate` (chi-square, 2 dof: 5.99 is 95 %), is `moving`
+    #: the optical flow's error on an object's speed across the line of sight (0: flow not used)
+    flow_sigma_m_s: float = field(default=0.15, metadata=_num(0.0, 5.0, unit="m/s"))
+    #: a flow speed whose squared distance from the track's (chi-square, 1 dof) is over this is
+    #: not taken (6.63 is 99 %)
+    flow_gate: float = field(default=6.63, metadata=_num(0.1, 100.0))
+    #: a confirmed track is `moving` when its velocity across the line of sight is over
+    #: `moving_speed_m_s`, or along it over `moving_along_m_s` (along it the floor points'
+    #: drift as the range closes reads as up to 1 m/s), each with its squared distance from 0
+    #: over `moving_gate` (chi-square, 1 dof: 3.84 is 95 %)
     moving_speed_m_s: float = field(default=0.15, metadata=_num(0.0, 5.0, unit="m/s"))
-    moving_gate: float = field(default=5.99, metadata=_num(0.0, 100.0))
+    moving_along_m_s: float = field(default=1.5, metadata=_num(0.0, 10.0, unit="m/s"))
+    moving_gate: float = field(default=3.84, metadata=_num(0.0, 100.0))
 
 
 @dataclass(frozen=True)

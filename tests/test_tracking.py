@@ -217,3 +217,18 @@ def test_the_objects_and_tracks_round_trip_through_the_recording_with_their_sche
     (track,) = last["items"]
     assert track["confirmed"] and track["label"] == "person" and track["hits"] == 3
     assert track["floor_m"] == pytest.approx([1.3, 0.1], abs=1e-6)
+
+
+def test_speed_along_the_line_of_sight_is_moving_only_when_fast(tracker: GnnTracker) -> None:
+    """A bin whose measured range recedes at 0.5 m/s while it stands (the detector's box bottom
+    rising as the robot closes in) is not flagged moving: along the line of sight a single
+    camera cannot tell that from walking. Across it, 0.5 m/s is."""
+    for k in range(15):
+        receding = tracker.update(Objects(k * DT, (seen((1.5 + 0.1 * k, 0.0), "bin"),)), (0.0, 0.0, 0.0))
+    (track,) = receding.items
+    assert track.velocity_m_s[0] == pytest.approx(0.5, abs=0.1) and not track.moving
+    tracker.reset()
+    for k in range(15):
+        crossing = tracker.update(Objects(k * DT, (seen((2.0, -0.7 + 0.1 * k), "person"),)), (0.0, 0.0, 0.0))
+    (track,) = crossing.items
+    assert track.velocity_m_s[1] == pytest.approx(0.5, abs=0.1) and track.moving

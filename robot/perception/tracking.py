@@ -1,13 +1,14 @@
 """Global-nearest-neighbour tracking of the obstacles the objects task finds (paper 001).
 
 A track is one obstacle on the floor: a constant-velocity Kalman filter with state
-``(x, y, vx, vy)`` in the odometry frame (the dead-reckoned frame the robot started in, a
-right-handed floor frame, metres). Tracks are kept there and not in the robot frame so that the
+``(x, y, vx, vy)`` in a floor frame fixed to the world (right-handed, metres; the firmware's is
+its dead reckoning with each turn measured on the floor's optical flow,
+:mod:`robot.perception.flow`). Tracks are kept there and not in the robot frame so that the
 robot's own motion is taken out before association: a crate stays put while the robot drives
 past it, and a walker's velocity is its own.
 
-One update takes a frame's :class:`~robot.perception.objects.Objects` and the odometry pose at
-the frame's time:
+One update takes a frame's :class:`~robot.perception.objects.Objects` and the robot's pose in
+that frame at the frame's time:
 
 1. every track is predicted to the frame's time (white-noise acceleration ``accel_m_s2``);
 2. the measurements are the boxes the classifier calls an obstacle and that have a floor point
@@ -33,8 +34,12 @@ the frame's time:
    nearer than the lowest image row, or within ``view_margin_px`` of the border, where its box
    would be cut and give no floor point) it coasts on its prediction.
 
-A confirmed track is ``moving`` when its speed is significant: over ``moving_speed_m_s``, and
-its velocity's squared Mahalanobis distance from standing still over ``moving_gate``.
+A box with an optical-flow speed across the line of sight (``flow_across_m_s``,
+:mod:`robot.perception.flow`) also updates its track's velocity across the line of sight (a
+scalar Kalman update, deviation ``flow_sigma_m_s``, gated by ``flow_gate``).
+
+A confirmed track is ``moving`` when its velocity across the line of sight, or along it, is
+significantly over ``moving_speed_m_s`` or ``moving_along_m_s`` (:meth:`GnnTracker._moving`).
 
 Nothing steers on the tracks: the stop rules stay with the sonar and the DCT/DWT detection.
 """
@@ -84,7 +89,8 @@ class Track:
 class Tracks:
     """The tracks after the update with the frame taken at ``t``; ``measurements`` is how many
     boxes it took, ``assigned`` how many of them went to a track that existed before it,
-    ``pose`` the odometry pose (x, y, yaw) the frame was taken at."""
+    ``pose`` the robot's pose (x, y, yaw) the frame was taken at, in the floor frame the
+    tracks are kept in."""
 
     t: float
     items: tuple[Track, ...]
@@ -119,6 +125,13 @@ def _inside(part: tuple[float, float, float, float], whole: tuple[float, float, 
     h = min(part[3], whole[3]) - max(part[1], whole[1])
     area = _area(part)
     return max(0.0, w) * max(0.0, h) / area if area > 0 else 0.0
+
+
+def _left_of(point: Point, camera_x_m: float) -> np.ndarray:
+    """Unit vector square to the line of sight from the camera to ``point``, to its left."""
+    dx, dy = point[0] - camera_x_m, point[1]
+    norm = math.hypot(dx, dy) or 1.0
+    return np.array([-dy / norm, dx / norm])
 
 
 def _rotation(yaw: float) -> np.ndarray:
@@ -202,8 +215,9 @@ class GnnTracker:
 
     # -- one update --------------------------------------------------------------------------
     def update(self, objects: Objects, pose: Pose) -> Tracks:
-        """Take a frame's objects, seen with the robot at odometry ``pose`` (x, y, yaw), and
-        return the tracks at the frame's time."""
+        """Take a frame's objects, seen with the robot at ``pose`` (x, y, yaw) of the floor frame
+        the tracks are kept in (the firmware's: its dead reckoning with the turns measured on
+        the floor), and return the tracks at the frame's time."""
         t = objects.t
         p = self.params
         if self._t is not None and t < self._t:
@@ -213,11 +227,14 @@ class GnnTracker:
         self._predict(t)
         self._t = t
         points, covs, labels = [], [], []
+        flows: list[tuple[np.ndarray, float] | None] = []
         for item, point in self.measurements(objects):
             points.append(origin + rot @ np.asarray(point))
             covs.append(rot @ self.measurement_covariance(point) @ rot.T)
             labels.append(item.label)
-        assigned = self._associate(points, covs, labels, t)
+            flows.append(None if item.flow_across_m_s is None else (rot @ _left_of(point, self.ground.x_offset_m),
+                                                                      item.flow_across_m_s))
+        assigned = self._associate(points, covs, labels, flows, t)
         # missed tracks: only those that should have been seen count a miss
         inverse = rot.T
         kept: list[_State] = []
@@ -252,7 +269,8 @@ class GnnTracker:
             track.x = f @ track.x
             track.p = f @ track.p @ f.T + q
 
-    def _associate(self, points: list[np.ndarray], covs: list[np.ndarray], labels: list[str], t: float) -> int:
+    def _associate(self, points: list[np.ndarray], covs: list[np.ndarray], labels: list[str],
+                   flows: list[tuple[np.ndarray, float] | None], t: float) -> int:
         p = self.params
         tracks = self._tracks
         taken: dict[int, int] = {}
@@ -270,7 +288,7 @@ class GnnTracker:
             taken = {int(j): int(i) for i, j in zip(rows, cols, strict=True) if cost[i, j] < _REFUSED}
         h = np.zeros((2, 4))
         h[0, 0] = h[1, 1] = 1.0
-        for j, (z, r, label) in enumerate(zip(points, covs, labels, strict=True)):
+        for j, (z, r, label, flow) in enumerate(zip(points, covs, labels, flows, strict=True)):
             i = taken.get(j)
             if i is None:
                 v0 = p.initial_speed_sigma_m_s ** 2
@@ -280,27 +298,42 @@ class GnnTracker:
                 state.labels[label] += 1
                 self._next_id += 1
                 tracks.append(state)
+            else:
+                state = tracks[i]
+                s = state.p[:2, :2] + r
+                gain = state.p @ h.T @ np.linalg.inv(s)
+                state.x = state.x + gain @ (z - state.x[:2])
+                # Joseph form: stays symmetric and positive definite
+                keep = np.eye(4) - gain @ h
+                state.p = keep @ state.p @ keep.T + gain @ r @ gain.T
+            if flow is not None and p.flow_sigma_m_s > 0:
+                self._flow_update(state, *flow)
+            if i is None:
                 continue
-            track = tracks[i]
-            s = track.p[:2, :2] + r
-            gain = track.p @ h.T @ np.linalg.inv(s)
-            track.x = track.x + gain @ (z - track.x[:2])
-            # Joseph form: stays symmetric and positive definite
-            keep = np.eye(4) - gain @ h
-            track.p = keep @ track.p @ keep.T + gain @ r @ gain.T
+            track = state
             track.hits += 1
             track.missed = 0
             track.seen_t = t
             track.labels[label] += 1
         return len(taken)
 
+    def _flow_update(self, track: _State, left: np.ndarray, speed: float) -> None:
+        """The optical flow's speed across the line of sight (``left``, a unit vector of the
+        odometry frame) as a scalar measurement of the velocity (Kalman, Joseph form)."""
+        h = np.array([0.0, 0.0, left[0], left[1]])
+        r = self.params.flow_sigma_m_s ** 2
+        s = float(h @ track.p @ h) + r
+        if float((speed - h @ track.x) ** 2 / s) > self.params.flow_gate:
+            return  # a flow the track cannot have: the corners were on something else
+        gain = track.p @ h / s
+        track.x = track.x + gain * (speed - float(h @ track.x))
+        keep = np.eye(4) - np.outer(gain, h)
+        track.p = keep @ track.p @ keep.T + r * np.outer(gain, gain)
+
     def _public(self, track: _State, t: float, origin: np.ndarray, inverse: np.ndarray) -> Track:
         p = self.params
         position = inverse @ (track.x[:2] - origin)
         velocity = inverse @ track.x[2:]
-        cov_v = track.p[2:, 2:]
-        speed = float(np.hypot(*track.x[2:]))
-        significant = float(track.x[2:] @ np.linalg.solve(cov_v, track.x[2:])) > p.moving_gate
         confirmed = track.hits >= p.confirm_hits
         return Track(
             id=track.id,
@@ -312,5 +345,24 @@ class GnnTracker:
             age_s=t - track.born_t,
             unseen_s=t - track.seen_t,
             confirmed=confirmed,
-            moving=confirmed and speed > p.moving_speed_m_s and significant,
+            moving=confirmed and self._moving(track, origin),
         )
+
+    def _moving(self, track: _State, origin: np.ndarray) -> bool:
+        """Whether the track's velocity says it moves: across the line of sight faster than
+        ``moving_speed_m_s``, or along it faster than ``moving_along_m_s``, each significantly
+        (the component's squared distance from 0 over ``moving_gate``). Along the line of sight
+        the velocity comes from the floor points alone, whose error drifts as the range closes
+        (the detector's box bottom): a standing obstacle seems to approach or recede."""
+        p = self.params
+        sight = track.x[:2] - origin
+        norm = float(np.hypot(*sight))
+        if norm < 1e-6:
+            return False
+        sight /= norm
+        for axis, least in ((np.array([-sight[1], sight[0]]), p.moving_speed_m_s), (sight, p.moving_along_m_s)):
+            v = float(axis @ track.x[2:])
+            var = float(axis @ track.p[2:, 2:] @ axis)
+            if abs(v) > least and v * v > p.moving_gate * var:
+                return True
+        return False
