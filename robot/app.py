@@ -28,7 +28,7 @@ from robot.config import Config
 from robot.control import Arbiter, PathTracker, wheel_duties
 from robot.geometry import GroundPlane, PinholeCamera
 from robot.loop import ControlLoop, PeriodicTask, Runtime, Tick
-from robot.perception.motion import Odometry
+from robot.perception.motion import Odometry, compose
 from robot.perception.obstacles import ObstacleDetector
 from robot.perception.path import ColourPathFollower, frame_is_dark
 from robot.perception.ranging import fuse_range
@@ -40,6 +40,8 @@ from robot.state import Board, Command, SafetyVerdict
 if TYPE_CHECKING:
     from pathlib import Path
 
+    from robot.perception.flow import BoxFlow
+    from robot.perception.motion import PlanarMotion
     from robot.perception.objects import ObjectFinder, Objects
     from robot.perception.place import PlaceClassifier, RoomFilter
     from robot.perception.tracking import GnnTracker, Tracks
@@ -162,10 +164,16 @@ class Firmware:
             self.place_filter = RoomFilter(self.place.classes, cfg.models.place_dwell_s)
         self.objects = object_finder(cfg, ground)
         self.object_tracker: GnnTracker | None = None
+        self.box_flow: BoxFlow | None = None
+        self._objects_previous: Frame | None = None
+        #: the pose the tracker keeps its tracks against: the odometry's, its turns checked on the floor
+        self._track_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
         if self.objects is not None:
+            from robot.perception.flow import BoxFlow
             from robot.perception.tracking import GnnTracker
 
             self.object_tracker = GnnTracker(ground, cfg.track)
+            self.box_flow = BoxFlow(ground)
         self.detector = ObstacleDetector(
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
         )
@@ -284,21 +292,40 @@ class Firmware:
         if self.objects is None or frame is None or frame.seq == self._last_objects_seq:
             return
         self._last_objects_seq = frame.seq
-        # the tracks are kept in the odometry frame: the pose the frame was taken at
+        # the tracks are kept in the odometry frame: the pose the frame was taken at; the flow
+        # takes the robot's motion since the task's previous frame
         pose = self.odometry.pose_at(frame.t) or self.odometry.pose
-        found, tracks = await self.runtime.compute("objects", self._find_and_track, frame, pose)
+        previous = self._objects_previous
+        motion = None if previous is None else self.odometry.motion_between(previous.t, frame.t)
+        found, tracks = await self.runtime.compute("objects", self._find_and_track, frame, pose,
+                                                   previous if motion is not None else None, motion)
+        self._objects_previous = None if frame_is_dark(frame, self.cfg.safety.black_frame_luma) else frame
         self.board.objects = found
         self.board.tracks = tracks
         tick.input_age("frame", self.runtime.now() - frame.t)
         self.recorder.write("objects", found.t, found)
         self.recorder.write("tracks", found.t, tracks)
 
-    def _find_and_track(self, frame: Frame, pose: tuple[float, float, float]) -> tuple[Objects, Tracks]:
-        """The objects job, in the compute pool: the three models on the frame, then the
-        tracker (only this job touches it, and the task awaits one job before the next)."""
-        assert self.objects is not None and self.object_tracker is not None
+    def _find_and_track(self, frame: Frame, pose: tuple[float, float, float], previous: Frame | None,
+                        motion: PlanarMotion | None) -> tuple[Objects, Tracks]:
+        """The objects job, in the compute pool: the three models on the frame, the optical
+        flow of their boxes since ``previous``, then the tracker (only this job touches it and
+        its pose, and the task awaits one job before the next). The tracker's pose chains the
+        motions between the task's frames, each turn measured on the floor where it can be:
+        the dead reckoning's turns drift (an untrimmed motor pair), and a drift turns every
+        standing track into a walker."""
+        assert self.objects is not None and self.object_tracker is not None and self.box_flow is not None
         found = self.objects.find(frame)
-        return found, self.object_tracker.update(found, pose)
+        if previous is None or motion is None:
+            # no motion to chain from: the tracks start again in the odometry's frame
+            self.object_tracker.reset()
+            self._track_pose = pose
+        else:
+            # the boxes' flow, and the turn since the previous frame as the floor shows it
+            # (else as dead-reckoned)
+            found, flow = self.box_flow.annotate(found, previous, frame, motion, self.object_tracker.choose_point)
+            self._track_pose = compose(self._track_pose, flow.motion)
+        return found, self.object_tracker.update(found, self._track_pose)
 
     async def _detect_step(self, tick: Tick) -> None:
         frame = self.board.frame

@@ -41,7 +41,8 @@ def test_the_objects_task_finds_the_crate_ahead_with_its_class_and_floor_point(r
     the classifier calls it a box, and the mathematical solution puts its near face where the
     simulator has it within 5 cm forward and across; the MLP within 10 cm while the face is 0.6 m
     or more away (nearer, where the crate fills the frame's height, it errs by up to 21 cm:
-    docs/models.md). Recorded on ``objects``, the latest on the board."""
+    docs/models.md); the optical flow gives it no speed across the line of sight (under
+    0.06 m/s). Recorded on ``objects``, the latest on the board."""
     pinned: list[float] = []
 
     def place(world) -> None:  # type: ignore[no-untyped-def]
@@ -55,7 +56,7 @@ def test_the_objects_task_finds_the_crate_ahead_with_its_class_and_floor_point(r
     assert run.firmware.board.objects is found[-1][1]
     assert run.firmware.loop.tasks["objects"].stats.overruns == 0
     times = [s[0] for s in run.truth]
-    checked = 0
+    checked = flows = 0
     for t, objects in found:
         assert isinstance(objects, Objects) and objects.t == t
         if t < 0.6:
@@ -70,8 +71,11 @@ def test_the_objects_task_finds_the_crate_ahead_with_its_class_and_floor_point(r
         if near_x >= 0.6:
             assert abs(mx - near_x) < 0.10 and abs(my - across) < 0.05, (t, crates[0], near_x, across)
         assert crates[0].detector_label == "box" and crates[0].probability > 0.5
+        if crates[0].flow_across_m_s is not None:  # the crate stands: no flow of its own
+            assert abs(crates[0].flow_across_m_s) < 0.06, (t, crates[0])
+            flows += 1
         checked += 1
-    assert checked >= 15
+    assert checked >= 15 and flows >= 12
 
     # the tracker: one confirmed track on the crate from its third frame, where it stands
     tracks = run.recorder.get("tracks")
@@ -92,10 +96,12 @@ def test_the_objects_task_finds_the_crate_ahead_with_its_class_and_floor_point(r
 
 def test_the_tracker_follows_a_crate_crossing_ahead_with_its_own_velocity(room: Path, tmp_path: Path) -> None:
     """A crate slides across the tape 1.6 m ahead at 0.4 m/s while the robot drives at it: the
-    firmware's tracker, on its dead-reckoned odometry (the motors trimmed as `robot calibrate`
-    trims them: the simulated right wheel runs 4 % fast), keeps one confirmed track on it, gives
-    its velocity over the floor (the robot's own motion taken out) within 0.12 m/s in every
-    frame that measures it from its fourth on, and flags it moving."""
+    firmware's tracker keeps one confirmed track on it, gives its velocity over the floor (the
+    robot's own motion taken out) within 0.12 m/s in every frame that measures it from its
+    fourth on, and flags it moving. The motors are untrimmed (the simulated right wheel runs
+    4 % fast), so the dead reckoning's heading drifts; the turns measured on the floor's flow
+    take the drift out. The optical flow of the crate's box gives its speed across the line of
+    sight within 0.15 m/s in every frame it measures."""
     speed, start = 0.4, {}
 
     def mover(k: int):  # type: ignore[no-untyped-def]
@@ -107,7 +113,10 @@ def test_the_tracker_follows_a_crate_crossing_ahead_with_its_own_velocity(room: 
         return move
 
     events = [(0.5 + 0.05 * k, mover(k)) for k in range(80)]  # 4 s across, 1.6 m
-    run = drive(room, objects_config(tmp_path, "[robot]\ntrim_right = 0.9615\n"), 4.5, events)
+    run = drive(room, objects_config(tmp_path), 4.5, events)
+    flows = [o.flow_across_m_s for t, objects in run.recorder.get("objects") for o in objects.items
+             if o.label == "box" and o.flow_across_m_s is not None]
+    assert len(flows) >= 8 and all(abs(f - speed) < 0.15 for f in flows), flows
     moving, ids = [], set()
     times = [s[0] for s in run.truth]
     for t, frame_tracks in run.recorder.get("tracks"):

@@ -18,9 +18,12 @@ when its frame was taken, until the goal. The figures:
 - ``id_switches``: how often a confirmed track passes from one obstacle to another, and
   ``tracks_per_obstacle``: how many confirmed tracks each obstacle that had one was given over the
   drive (1 is an unbroken track);
+- ``flow``: the mean absolute error of the optical flow's speed across the line of sight
+  (``flow_across_m_s`` of the boxes the tracker takes) on walking and on standing obstacles;
 - ``moving``: on obstacles walking faster than ``moving_speed_m_s``, the share of their confirmed
   tracks' frames flagged ``moving`` and the mean velocity error; on standing obstacles (slower
-  than :data:`STANDING_M_S`, a walker holding still included) the share wrongly flagged.
+  than :data:`STANDING_M_S`, a walker holding still included) the share wrongly flagged; both
+  over the frames that measured the track (a coasting track grows unsure of its velocity).
 """
 
 from __future__ import annotations
@@ -115,6 +118,7 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
     tracks_of: dict[str, set[int]] = defaultdict(set)
     walk_flagged = walk_frames = still_flagged = still_frames = 0
     speed_err: list[float] = []
+    flow_err: dict[str, list[float]] = {"walking": [], "standing": []}
     previous: dict[str, tuple[float, float, float]] = {}
     for found, tracks, state in rows:
         pose = (state.x, state.y, state.yaw)
@@ -127,7 +131,8 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
                 velocity[o.name] = ((o.x - before[0]) / (state.t - before[2]), (o.y - before[1]) / (state.t - before[2]))
             previous[o.name] = (o.x, o.y, state.t)
         measured: set[str] = set()
-        for _item, point in taker.measurements(found):
+        c, s = math.cos(state.yaw), math.sin(state.yaw)
+        for item, point in taker.measurements(found):
             match = look(point, footprints)
             if match is None or match == AMBIGUOUS:
                 continue
@@ -135,9 +140,16 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
             meas_pred.append(point)
             meas_true.append(at)
             measured.add(names[index])
+            true_v = velocity.get(names[index], None if state.obstacles[index].moving else (0.0, 0.0))
+            if item.flow_across_m_s is not None and true_v is not None:
+                # the obstacle's own velocity across the line of sight, robot axes
+                vx, vy = c * true_v[0] + s * true_v[1], -s * true_v[0] + c * true_v[1]
+                norm = math.hypot(point[0] - cam_x, point[1]) or 1.0
+                across = (-point[1] * vx + (point[0] - cam_x) * vy) / norm
+                walking = math.hypot(*true_v) > cfg.track.moving_speed_m_s
+                flow_err["walking" if walking else "standing"].append(abs(item.flow_across_m_s - across))
         measured_pairs += len(measured)
         covered: set[str] = set()
-        c, s = math.cos(state.yaw), math.sin(state.yaw)
         for track in tracks.confirmed:
             match = look(track.floor_m, footprints)
             if match == AMBIGUOUS:
@@ -161,7 +173,7 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
             true_v = velocity.get(name)
             if true_v is None and not state.obstacles[index].moving:
                 true_v = (0.0, 0.0)
-            if true_v is None:  # a walker's first frame: its speed is not known yet
+            if true_v is None or track.unseen_s > 0:  # a walker's first frame; a coasting track
                 continue
             if math.hypot(*true_v) > cfg.track.moving_speed_m_s:
                 walk_frames += 1
@@ -180,6 +192,10 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
         "id_switches": switches,
         "tracks_per_obstacle": round(float(np.mean([len(v) for v in tracks_of.values()])), 3) if tracks_of else None,
         "obstacles_tracked": len(tracks_of),
+        "flow": {
+            kind: {"scored": len(errs), "mean_abs_err_m_s": round(float(np.mean(errs)), 3) if errs else None}
+            for kind, errs in flow_err.items()
+        },
         "moving": {
             "walking_frames": walk_frames, "walking_flagged": _ratio(walk_flagged, walk_frames),
             "velocity_err_m_s": round(float(np.mean(speed_err)), 3) if speed_err else None,
@@ -214,7 +230,7 @@ def _cm(figures: dict[str, Any]) -> str:
 
 
 def format_result(result: dict[str, Any]) -> str:
-    moving = result["moving"]
+    moving, flow = result["moving"], result["flow"]
     return "\n".join([
         f"tracking on a drive on {result['world']} (seed {result['seed']}, {result['frames']} frames at {result['hz']:g} Hz)",
         f"  measured floor points X / Y   {_cm(result['measurement'])}",
@@ -222,6 +238,9 @@ def format_result(result: dict[str, Any]) -> str:
         f"  recall {result['recall']}, false tracks {result['false_tracks']} of {result['track_frames']} track frames",
         f"  id switches {result['id_switches']}, tracks per obstacle {result['tracks_per_obstacle']} "
         f"({result['obstacles_tracked']} obstacles tracked)",
+        f"  flow across the line of sight: error {flow['walking']['mean_abs_err_m_s']} m/s on "
+        f"{flow['walking']['scored']} walking boxes, {flow['standing']['mean_abs_err_m_s']} m/s on "
+        f"{flow['standing']['scored']} standing ones",
         f"  walkers: {moving['walking_frames']} frames, flagged moving {moving['walking_flagged']}, velocity error "
         f"{moving['velocity_err_m_s']} m/s; standing: {moving['standing_frames']} frames, flagged moving "
         f"{moving['standing_flagged']}",
