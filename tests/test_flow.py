@@ -89,3 +89,10 @@ def test_no_measurement_without_a_floor_point_corners_or_time() -> None:
     assert BoxFlow(GROUND).measure(flat, flat, 0.2, STILL, [box, box], [(1.5, 0.0), None]).speeds == (None, None)
     with pytest.raises(ValueError, match="dt_s must be > 0"):
         BoxFlow(GROUND).measure(flat, flat, 0.0, STILL, [box], [(1.5, 0.0)])
+
+
+def test_compose_chains_a_motion_made_in_the_poses_own_frame() -> None:
+    from robot.perception.motion import compose
+
+    x, y, yaw = compose((1.0, 2.0, math.pi / 2), PlanarMotion(0.5, 0.1, 0.2))
+    assert (x, y, yaw) == pytest.approx((1.0 - 0.1, 2.0 + 0.5, math.pi / 2 + 0.2))
