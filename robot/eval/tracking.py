@@ -61,9 +61,10 @@ def _ratio(num: int, den: int) -> float | None:
 def drive_tracks(world: str, *, duration_s: float, seed: int,
                  config: list[Path] | None = None) -> tuple[Any, Config, list[tuple[Objects, Tracks, Any]]]:
     """Drive ``world`` as ``robot sim`` does with the objects task on, and pair each run of it
-    (the objects and the tracks the firmware made of them, on its own dead-reckoned odometry)
-    with the simulator's truth when its frame was taken, until the goal: (the world spec, the
-    configuration it ran with, [(objects, tracks, truth)])."""
+    (the objects and the tracks the firmware made of them, in its floor frame: the dead
+    reckoning with the turns measured on the floor) with the simulator's truth when its frame
+    was taken, until the goal: (the world spec, the configuration it ran with, [(objects,
+    tracks, truth)])."""
     import io
 
     from robot.sim import SimOptions, run_sim

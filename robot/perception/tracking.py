@@ -106,7 +106,7 @@ class Tracks:
 @dataclass(slots=True)
 class _State:
     id: int
-    x: np.ndarray  # (4,) x, y, vx, vy in the odometry frame
+    x: np.ndarray  # (4,) x, y, vx, vy in the tracks' floor frame
     p: np.ndarray  # (4, 4)
     born_t: float
     seen_t: float
@@ -151,7 +151,7 @@ class GnnTracker:
         self._t: float | None = None
 
     def reset(self) -> None:
-        """Forget every track (the odometry frame they are kept in was restarted)."""
+        """Forget every track (the floor frame they are kept in was restarted)."""
         self._tracks.clear()
         self._t = None
 
@@ -319,7 +319,7 @@ class GnnTracker:
 
     def _flow_update(self, track: _State, left: np.ndarray, speed: float) -> None:
         """The optical flow's speed across the line of sight (``left``, a unit vector of the
-        odometry frame) as a scalar measurement of the velocity (Kalman, Joseph form)."""
+        tracks' floor frame) as a scalar measurement of the velocity (Kalman, Joseph form)."""
         h = np.array([0.0, 0.0, left[0], left[1]])
         r = self.params.flow_sigma_m_s ** 2
         s = float(h @ track.p @ h) + r
