@@ -186,33 +186,45 @@ class GroundPlane:
         With lens distortion the pixels are first undistorted
         (:meth:`PinholeCamera.undistort_pixels`); a pixel where the lens model cannot be
         inverted maps to no floor point."""
+        u, v, valid = self.camera.undistort_pixels(u, v)
+        ray_x, ray_y, ray_z = self.rays(u, v)
+        below = (ray_z < -1e-6) & valid
+        scale = np.where(below, self.height_m / np.where(below, -ray_z, 1.0), np.nan)
+        return self.x_offset_m + scale * ray_x, scale * ray_y, below
+
+    def rays(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Directions (x ahead, y left, z up; robot frame, not unit length) of the rays from
+        the camera through pixel centres (u, v) of the ideal pinhole image (undistorted
+        pixels): the inverse of :meth:`points_to_pixels`."""
         cam = self.camera
-        u, v, valid = cam.undistort_pixels(u, v)
         xc = (u + 0.5 - cam.cx) / cam.fx
         yc = (v + 0.5 - cam.cy) / cam.fy
         s, c = math.sin(math.radians(self.pitch_deg)), math.cos(math.radians(self.pitch_deg))
         # ray = forward + xc * right + yc * down, with forward = (c, 0, -s), down = (-s, 0, -c),
         # right = (0, -1, 0)
-        ray_x = c - yc * s
-        ray_y = -xc
-        ray_z = -s - yc * c
-        below = (ray_z < -1e-6) & valid
-        scale = np.where(below, self.height_m / np.where(below, -ray_z, 1.0), np.nan)
-        return self.x_offset_m + scale * ray_x, scale * ray_y, below
+        return c - yc * s, -xc, -s - yc * c
 
-    def point_to_pixel(self, x_m: float, y_m: float, z_m: float = 0.0) -> tuple[float, float] | None:
-        """Pixel (u, v) of the ideal pinhole image (OpenCV's pixel-centre convention, as
-        :meth:`pixel_to_floor` inverts) where the point (x ahead, y left, z up) of the robot
-        frame is seen; ``None`` behind the camera."""
+    def points_to_pixels(self, x_m: np.ndarray, y_m: np.ndarray, z_m: np.ndarray | float = 0.0
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (u, v) of the ideal pinhole image (OpenCV's pixel-centre convention, as
+        :meth:`pixel_to_floor` inverts) where the points (x ahead, y left, z up) of the robot
+        frame are seen; NaN for a point behind the camera."""
         cam = self.camera
         s, c = math.sin(math.radians(self.pitch_deg)), math.cos(math.radians(self.pitch_deg))
-        dx, dy, dz = x_m - self.x_offset_m, y_m, z_m - self.height_m
+        dx, dy, dz = np.asarray(x_m, np.float64) - self.x_offset_m, np.asarray(y_m, np.float64), \
+            np.asarray(z_m, np.float64) - self.height_m
         forward = c * dx - s * dz
-        if forward <= 1e-9:
-            return None
+        forward = np.where(forward > 1e-9, forward, np.nan)
         right = -dy
         down = -s * dx - c * dz
         return cam.cx + cam.fx * right / forward - 0.5, cam.cy + cam.fy * down / forward - 0.5
+
+    def point_to_pixel(self, x_m: float, y_m: float, z_m: float = 0.0) -> tuple[float, float] | None:
+        """:meth:`points_to_pixels` of one point; ``None`` behind the camera."""
+        u, v = self.points_to_pixels(np.array([x_m]), np.array([y_m]), z_m)
+        if not np.isfinite(u[0]):
+            return None
+        return float(u[0]), float(v[0])
 
     def floor_maps(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel floor x and y (NaN above the horizon), shape (H, W), float32."""

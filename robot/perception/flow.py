@@ -193,11 +193,7 @@ class BoxFlow:
             return None
         sight /= distance
         # each corner on the upright plane through the floor point, square to the line of sight
-        cam = ground.camera
-        xc = (now[:, 0] + 0.5 - cam.cx) / cam.fx
-        yc = (now[:, 1] + 0.5 - cam.cy) / cam.fy
-        sp, cp = math.sin(math.radians(ground.pitch_deg)), math.cos(math.radians(ground.pitch_deg))
-        rays = np.column_stack([cp - yc * sp, -xc, -sp - yc * cp])
+        rays = np.column_stack(ground.rays(now[:, 0].astype(np.float64), now[:, 1].astype(np.float64)))
         along = rays[:, 0] * sight[0] + rays[:, 1] * sight[1]
         if np.any(along <= 1e-6):
             return None
@@ -217,11 +213,5 @@ class BoxFlow:
         return float(np.median(residual)) / dt_s
 
     def _columns(self, points: np.ndarray) -> np.ndarray:
-        """Image columns of robot-frame points (N, 3), the ideal pinhole of
-        :meth:`GroundPlane.point_to_pixel`; NaN behind the camera."""
-        ground = self.ground
-        sp, cp = math.sin(math.radians(ground.pitch_deg)), math.cos(math.radians(ground.pitch_deg))
-        dx, dz = points[:, 0] - ground.x_offset_m, points[:, 2] - ground.height_m
-        forward = cp * dx - sp * dz
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(forward > 1e-9, ground.camera.cx + ground.camera.fx * -points[:, 1] / forward - 0.5, np.nan)
+        """Image columns of robot-frame points (N, 3); NaN behind the camera."""
+        return self.ground.points_to_pixels(points[:, 0], points[:, 1], points[:, 2])[0]
