@@ -105,10 +105,7 @@ class Odometry:
             cv, cw = self._cmd
             v = cv + (self._v - cv) * mean_factor
             w = cw + (self._w - cw) * mean_factor
-            x, y, th = self._pose
-            step = PlanarMotion.from_speeds(v, w, dt)
-            c, s = math.cos(th), math.sin(th)
-            self._pose = (x + c * step.dx_m - s * step.dy_m, y + s * step.dx_m + c * step.dy_m, th + step.dtheta_rad)
+            self._pose = compose(self._pose, PlanarMotion.from_speeds(v, w, dt))
             self._v = cv + (self._v - cv) * decay
             self._w = cw + (self._w - cw) * decay
         if self._t is None or t >= self._t:
@@ -130,9 +127,7 @@ class Odometry:
                 return (x0 + f * (x1 - x0), y0 + f * (y1 - y0), th0 + f * (th1 - th0))
         # after the last command: extrapolate at the current speed
         t_last, x, y, th, _s = log[-1]
-        step = PlanarMotion.from_speeds(self._v, self._w, t - t_last)
-        c, s = math.cos(th), math.sin(th)
-        return (x + c * step.dx_m - s * step.dy_m, y + s * step.dx_m + c * step.dy_m, th + step.dtheta_rad)
+        return compose((x, y, th), PlanarMotion.from_speeds(self._v, self._w, t - t_last))
 
     def speed_at(self, t: float) -> tuple[float, float]:
         """(linear, angular) speed at ``t`` >= the last command, following the lag."""
