@@ -127,6 +127,30 @@ def _inside(part: tuple[float, float, float, float], whole: tuple[float, float, 
     return max(0.0, w) * max(0.0, h) / area if area > 0 else 0.0
 
 
+#: the measurement matrix of a floor point: the state's position
+_POSITION = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+
+def _kalman_update(track: _State, h: np.ndarray, z: np.ndarray, r: np.ndarray, *, gate: float | None = None) -> None:
+    """The Kalman update of ``track`` by the measurement ``z`` = ``h`` x with covariance ``r``
+    (Joseph form: the covariance stays symmetric and positive definite); skipped when ``gate``
+    is given and the innovation's squared Mahalanobis distance is over it."""
+    nu = z - h @ track.x
+    s = h @ track.p @ h.T + r
+    s_inv = np.linalg.inv(s)
+    if gate is not None and float(nu @ s_inv @ nu) > gate:
+        return
+    gain = track.p @ h.T @ s_inv
+    track.x = track.x + gain @ nu
+    keep = np.eye(4) - gain @ h
+    track.p = keep @ track.p @ keep.T + gain @ r @ gain.T
+
+
+def _position_sigma(track: _State) -> float:
+    """The position's standard deviation along its worst axis."""
+    return math.sqrt(float(np.linalg.eigvalsh(track.p[:2, :2])[-1]))
+
+
 def _left_of(point: Point, camera_x_m: float) -> np.ndarray:
     """Unit vector square to the line of sight from the camera to ``point``, to its left."""
     dx, dy = point[0] - camera_x_m, point[1]
@@ -246,9 +270,8 @@ class GnnTracker:
             if self.in_view((float(local[0]), float(local[1]))):
                 track.missed += 1
             tentative = track.hits < p.confirm_hits
-            sigma = math.sqrt(float(np.linalg.eigvalsh(track.p[:2, :2])[-1]))
             if (tentative and track.missed > 0) or track.missed >= p.max_missed \
-                    or t - track.seen_t > p.max_coast_s or sigma > p.max_sigma_m:
+                    or t - track.seen_t > p.max_coast_s or _position_sigma(track) > p.max_sigma_m:
                 continue
             kept.append(track)
         self._tracks = kept
@@ -286,8 +309,6 @@ class GnnTracker:
             cost = np.where(d2 <= p.gate, d2 + np.log(det), _REFUSED)
             rows, cols = linear_sum_assignment(cost)
             taken = {int(j): int(i) for i, j in zip(rows, cols, strict=True) if cost[i, j] < _REFUSED}
-        h = np.zeros((2, 4))
-        h[0, 0] = h[1, 1] = 1.0
         for j, (z, r, label, flow) in enumerate(zip(points, covs, labels, flows, strict=True)):
             i = taken.get(j)
             if i is None:
@@ -300,35 +321,19 @@ class GnnTracker:
                 tracks.append(state)
             else:
                 state = tracks[i]
-                s = state.p[:2, :2] + r
-                gain = state.p @ h.T @ np.linalg.inv(s)
-                state.x = state.x + gain @ (z - state.x[:2])
-                # Joseph form: stays symmetric and positive definite
-                keep = np.eye(4) - gain @ h
-                state.p = keep @ state.p @ keep.T + gain @ r @ gain.T
+                _kalman_update(state, _POSITION, z, r)
+                state.hits += 1
+                state.missed = 0
+                state.seen_t = t
+                state.labels[label] += 1
             if flow is not None and p.flow_sigma_m_s > 0:
-                self._flow_update(state, *flow)
-            if i is None:
-                continue
-            track = state
-            track.hits += 1
-            track.missed = 0
-            track.seen_t = t
-            track.labels[label] += 1
+                # the flow's speed across the line of sight (``left``, a unit vector of the
+                # tracks' floor frame), a scalar measurement of the velocity; one the track
+                # cannot have (the corners were on something else) is not taken
+                left, speed = flow
+                _kalman_update(state, np.array([[0.0, 0.0, left[0], left[1]]]), np.array([speed]),
+                               np.array([[p.flow_sigma_m_s ** 2]]), gate=p.flow_gate)
         return len(taken)
-
-    def _flow_update(self, track: _State, left: np.ndarray, speed: float) -> None:
-        """The optical flow's speed across the line of sight (``left``, a unit vector of the
-        tracks' floor frame) as a scalar measurement of the velocity (Kalman, Joseph form)."""
-        h = np.array([0.0, 0.0, left[0], left[1]])
-        r = self.params.flow_sigma_m_s ** 2
-        s = float(h @ track.p @ h) + r
-        if float((speed - h @ track.x) ** 2 / s) > self.params.flow_gate:
-            return  # a flow the track cannot have: the corners were on something else
-        gain = track.p @ h / s
-        track.x = track.x + gain * (speed - float(h @ track.x))
-        keep = np.eye(4) - np.outer(gain, h)
-        track.p = keep @ track.p @ keep.T + r * np.outer(gain, gain)
 
     def _public(self, track: _State, t: float, origin: np.ndarray, inverse: np.ndarray) -> Track:
         p = self.params
@@ -340,7 +345,7 @@ class GnnTracker:
             label=track.labels.most_common(1)[0][0],
             floor_m=(float(position[0]), float(position[1])),
             velocity_m_s=(float(velocity[0]), float(velocity[1])),
-            sigma_m=math.sqrt(float(np.linalg.eigvalsh(track.p[:2, :2])[-1])),
+            sigma_m=_position_sigma(track),
             hits=track.hits,
             age_s=t - track.born_t,
             unseen_s=t - track.seen_t,
