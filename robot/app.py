@@ -166,7 +166,8 @@ class Firmware:
         self.object_tracker: GnnTracker | None = None
         self.box_flow: BoxFlow | None = None
         self._objects_previous: Frame | None = None
-        #: the pose the tracker keeps its tracks against: the odometry's, its turns checked on the floor
+        #: the pose the tracker keeps its tracks against: the dead reckoning's motions chained,
+        #: their turns measured on the floor
         self._track_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
         if self.objects is not None:
             from robot.perception.flow import BoxFlow
@@ -292,13 +293,12 @@ class Firmware:
         if self.objects is None or frame is None or frame.seq == self._last_objects_seq:
             return
         self._last_objects_seq = frame.seq
-        # the tracks are kept in the odometry frame: the pose the frame was taken at; the flow
-        # takes the robot's motion since the task's previous frame
-        pose = self.odometry.pose_at(frame.t) or self.odometry.pose
+        # the job chains the dead reckoning's motion since the task's previous frame; where
+        # there is none, the tracks start again at the dead-reckoned pose of this one
         previous = self._objects_previous
         motion = None if previous is None else self.odometry.motion_between(previous.t, frame.t)
-        found, tracks = await self.runtime.compute("objects", self._find_and_track, frame, pose,
-                                                   previous if motion is not None else None, motion)
+        pose = self.odometry.pose_at(frame.t) or self.odometry.pose
+        found, tracks = await self.runtime.compute("objects", self._find_and_track, frame, pose, previous, motion)
         self._objects_previous = None if frame_is_dark(frame, self.cfg.safety.black_frame_luma) else frame
         self.board.objects = found
         self.board.tracks = tracks
@@ -317,7 +317,7 @@ class Firmware:
         assert self.objects is not None and self.object_tracker is not None and self.box_flow is not None
         found = self.objects.find(frame)
         if previous is None or motion is None:
-            # no motion to chain from: the tracks start again in the odometry's frame
+            # no motion to chain from: the tracks start again at the dead-reckoned pose
             self.object_tracker.reset()
             self._track_pose = pose
         else:

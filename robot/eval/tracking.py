@@ -125,11 +125,14 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
         pose = (state.x, state.y, state.yaw)
         names = [o.name for o in state.obstacles]
         footprints = [footprint_robot_frame(by_name[o.name], pose, (o.x, o.y)) for o in state.obstacles]
+        # each obstacle's velocity since the previous frame; a walker's first frame has none
         velocity = {}
         for o in state.obstacles:
             before = previous.get(o.name)
             if before is not None and state.t > before[2]:
                 velocity[o.name] = ((o.x - before[0]) / (state.t - before[2]), (o.y - before[1]) / (state.t - before[2]))
+            elif not o.moving:
+                velocity[o.name] = (0.0, 0.0)
             previous[o.name] = (o.x, o.y, state.t)
         measured: set[str] = set()
         c, s = math.cos(state.yaw), math.sin(state.yaw)
@@ -141,7 +144,7 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
             meas_pred.append(point)
             meas_true.append(at)
             measured.add(names[index])
-            true_v = velocity.get(names[index], None if state.obstacles[index].moving else (0.0, 0.0))
+            true_v = velocity.get(names[index])
             if item.flow_across_m_s is not None and true_v is not None:
                 # the obstacle's own velocity across the line of sight, robot axes
                 vx, vy = c * true_v[0] + s * true_v[1], -s * true_v[0] + c * true_v[1]
@@ -172,8 +175,6 @@ def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config
             vx, vy = track.velocity_m_s
             world_v = (c * vx - s * vy, s * vx + c * vy)
             true_v = velocity.get(name)
-            if true_v is None and not state.obstacles[index].moving:
-                true_v = (0.0, 0.0)
             if true_v is None or track.unseen_s > 0:  # a walker's first frame; a coasting track
                 continue
             if math.hypot(*true_v) > cfg.track.moving_speed_m_s:
