@@ -13,6 +13,7 @@ The obstacle detection of paper 000 (section II.A, eqs 1-13), on 8x8 blocks:
   fused per-frame pass the pipeline calls;
 - :func:`background_init`, :func:`background_update`: the background model (eq 1);
 - :func:`refine_mask`: the pixel mask inside the changed blocks;
+- :func:`cast_rays`: plan-view rays against line segments (the localization's sonar on its map);
 - :func:`warm_up`: compile everything once (to build Numba's cache at install time).
 
 Images are C-contiguous, finite (H, W) float32 with H and W multiples of 8; anything else is
@@ -45,6 +46,7 @@ from kernels.detect import (  # noqa: E402
     noise_sigma,
     shift_response,
 )
+from kernels.raycast import cast_rays  # noqa: E402
 from kernels.transforms import block_dct, block_haar  # noqa: E402
 from kernels.warm import warm_up  # noqa: E402
 
@@ -58,6 +60,7 @@ __all__ = [
     "background_init",
     "background_update",
     "block_abs_diff",
+    "cast_rays",
     "block_dct",
     "block_features",
     "block_haar",

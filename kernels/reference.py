@@ -265,3 +265,31 @@ def block_abs_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     check_image("a", a)
     check_image("b", b, like=a.shape)
     return np.abs(blocks(a) - blocks(b)).mean(axis=(-2, -1)).astype(np.float32)
+
+
+def cast_rays(origins: np.ndarray, headings: np.ndarray, segments: np.ndarray, *, cos_max_incidence: float,
+              max_range_m: float) -> np.ndarray:
+    """:func:`kernels.cast_rays` over the whole (rays, segments) matrix at once: the ray
+    ``o + t d`` meets the segment ``p + s e`` where ``t = (p - o) x e / (d x e)`` and
+    ``s = (p - o) x d / (d x e)``; the cosine between the ray and the segment's normal is
+    ``|d x e| / |e|``."""
+    from kernels.raycast import check_rays
+
+    check_rays(origins, headings, segments)
+    cos_min = check_number("cos_max_incidence", cos_max_incidence, low=0.0, high=1.0)
+    max_range = check_number("max_range_m", max_range_m, low=0.0, low_open=True)
+    o = origins[:, None, :]
+    d = np.stack([np.cos(headings), np.sin(headings)], axis=1)[:, None, :]
+    p, e = segments[None, :, :2], (segments[:, 2:] - segments[:, :2])[None]
+    length = np.hypot(e[..., 0], e[..., 1])
+
+    def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    denom = cross(d, e)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = cross(p - o, e) / denom
+        s = cross(p - o, d) / denom
+    ok = ((length > 0) & (np.abs(denom) >= 1e-12) & (np.abs(denom) >= cos_min * length)
+          & (t > 0) & (t <= max_range) & (s >= 0) & (s <= 1))
+    return np.where(ok, t, np.inf).min(axis=1, initial=np.inf)

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from kernels import _checks, background, detect, transforms
+from kernels import _checks, background, detect, raycast, transforms
 
 
 def warm_up() -> float:
@@ -50,4 +50,6 @@ def warm_up() -> float:
     ):
         background.background_update(bg, x, mask, 0.1)
     background.refine_mask(x, bg, np.zeros(grid, bool), threshold=1.0)
+    raycast.cast_rays(np.zeros((1, 2)), np.zeros(1), np.array([[1.0, -1.0, 1.0, 1.0]]), cos_max_incidence=0.5,
+                      max_range_m=4.0)
     return time.perf_counter() - start
