@@ -7,6 +7,9 @@ Tasks (rates from ``[loop]``):
 ``path``     finds the tape in the newest frame (compute pool)
 ``detect``   obstacle detection on every frame (compute pool), with the U-Net's obstacle class
              as its appearance cue; the U-Net runs once per frame for both (``segment`` job)
+``place``    the room CNN (``[models] place = "on"``), ``objects`` the detector, classifier,
+             position MLP and tracker (``[models] objects = "on"``), ``localize`` the Monte
+             Carlo localization on the map (``[localize] enabled``); nothing steers on them
 ``control``  safety verdict, arbiter, wheel duties to the motors (critical)
 ``watchdog`` checks the loop's own health (critical); the systemd watchdog is fed from here
 
@@ -18,8 +21,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from drivers.base import Camera, Motors, RangeSensor
 from drivers.errors import MotorLinkLost
@@ -28,7 +32,7 @@ from robot.config import Config
 from robot.control import Arbiter, PathTracker, wheel_duties
 from robot.geometry import GroundPlane, PinholeCamera
 from robot.loop import ControlLoop, PeriodicTask, Runtime, Tick
-from robot.perception.motion import Odometry, compose
+from robot.perception.motion import Odometry, PlanarMotion, compose
 from robot.perception.obstacles import ObstacleDetector
 from robot.perception.path import ColourPathFollower, frame_is_dark
 from robot.perception.ranging import fuse_range
@@ -41,7 +45,7 @@ if TYPE_CHECKING:
     from pathlib import Path
 
     from robot.perception.flow import BoxFlow
-    from robot.perception.motion import PlanarMotion
+    from robot.perception.localize import FloorMap, MonteCarloLocalizer
     from robot.perception.objects import ObjectFinder, Objects
     from robot.perception.place import PlaceClassifier, RoomFilter
     from robot.perception.tracking import GnnTracker, Tracks
@@ -128,6 +132,29 @@ def object_finder(cfg: Config, ground: GroundPlane, *, position: Path | None = N
     )
 
 
+def localizer(cfg: Config, floor_map: FloorMap | None = None) -> MonteCarloLocalizer | None:
+    """The Monte Carlo localization when ``[localize] enabled``, on ``floor_map`` or else the map
+    ``[localize] map`` names (a world name or TOML file; errors name the key and the file),
+    else ``None``."""
+    lc = cfg.localize
+    if not lc.enabled:
+        return None
+    from robot.errors import ConfigError
+    from robot.perception.localize import FloorMap, MonteCarloLocalizer
+
+    if floor_map is None:
+        if not lc.map:
+            raise ConfigError("`[localize] map` must name the map (a world name or a world TOML file) when "
+                              "`[localize] enabled = true`; got \"\"")
+        from drivers.sim.world import WorldError
+
+        try:
+            floor_map = FloorMap.load(lc.map, static_obstacles=lc.static_obstacles)
+        except WorldError as exc:
+            raise ConfigError(f"`[localize] map`: {exc}") from None
+    return MonteCarloLocalizer(floor_map, lc, sonar_x_m=cfg.robot.sonar_x_m)
+
+
 class Firmware:
     def __init__(
         self,
@@ -139,6 +166,7 @@ class Firmware:
         runtime: Runtime,
         recorder: Recorder | None = None,
         watchdog_hook: Callable[[], None] | None = None,
+        floor_map: FloorMap | None = None,
     ) -> None:
         self.cfg = cfg
         self.camera = camera
@@ -179,6 +207,12 @@ class Firmware:
             cfg.detect, ground, sonar_x_m=cfg.robot.sonar_x_m, half_width_m=cfg.robot.half_width_m
         )
         self.odometry = Odometry(lag_s=cfg.robot.motor_lag_s)
+        #: the Monte Carlo localization (``[localize] enabled``; ``floor_map``, default the
+        #: configured map) and the time it has moved its particles to
+        self.localizer = localizer(cfg, floor_map)
+        self._localize_t: float | None = None
+        #: the time of the newest sonar reading, path estimate and room frame it has taken
+        self._localize_seen: dict[str, float] = {}
         self._last_detect: tuple[int, float] | None = None
         self.motor_link_ok = True
         #: False holds the motors at zero whatever is proposed (the service between drives)
@@ -212,6 +246,8 @@ class Firmware:
             self.tasks.append(PeriodicTask("place", 1.0 / lp.place_hz, self._place_step, phase_s=0.013))
         if self.objects is not None:
             self.tasks.append(PeriodicTask("objects", 1.0 / lp.objects_hz, self._objects_step, phase_s=0.017))
+        if self.localizer is not None:
+            self.tasks.append(PeriodicTask("localize", 1.0 / lp.localize_hz, self._localize_step, phase_s=0.019))
         self.loop = ControlLoop(runtime, self.tasks, on_start=[self.camera.start], on_exit=[self.stop_motors])
 
     def warm_up_models(self) -> float:
@@ -326,6 +362,50 @@ class Firmware:
             found, flow = self.box_flow.annotate(found, previous, frame, motion, self.object_tracker.choose_point)
             self._track_pose = compose(self._track_pose, flow.motion)
         return found, self.object_tracker.update(found, self._track_pose)
+
+    async def _localize_step(self, tick: Tick) -> None:
+        """Move the particles to the newest sonar reading (else to now) by the dead reckoning's
+        motion since the last step, weigh them by that reading, the path follower's newest
+        estimate and the room CNN's newest frame (each only if the step has not had it), and
+        publish the belief. The motion is looked up here, on the loop thread that advances the
+        odometry; the job only touches the particles."""
+        assert self.localizer is not None
+        board, now = self.board, self.runtime.now()
+        seen = self._localize_seen
+
+        def fresh(name: str, value: Any) -> Any:
+            if value is None or value.t <= seen.get(name, -math.inf):
+                return None
+            seen[name] = value.t
+            return value
+
+        reading, path, place = fresh("range", board.range), fresh("path", board.path), fresh("place", board.place)
+        if reading is not None and self._sonar_sees_an_obstacle(now, reading):
+            reading = None  # an obstacle the camera sees where the sonar echoes: not the map's
+        last = self._localize_t
+        t = reading.t if reading is not None and (last is None or reading.t >= last) else now
+        motion = PlanarMotion(0.0, 0.0, 0.0) if last is None or t <= last else self.odometry.motion_between(last, t)
+        self._localize_t = t
+        classes = self.place.classes if self.place is not None else ()
+        # the job touches only the particles, and the task awaits one job before the next
+        estimate = await self.runtime.compute("localize", self.localizer.step, t, motion, reading, path, place, classes)
+        board.pose = estimate
+        if reading is not None:
+            tick.input_age("range", now - reading.t)
+        self.recorder.write("localize", estimate.t, estimate)
+
+    def _sonar_sees_an_obstacle(self, now: float, reading: Range) -> bool:
+        """Whether the camera's confirmed obstacle ahead is where ``reading`` echoes (within 3
+        sigma of each, and ``[localize] camera_gate_m``): the sonar then hears the obstacle,
+        which may be a person standing or a chair moved, and the localization leaves the
+        reading out (``[localize] skip_camera_obstacles``)."""
+        if not self.cfg.localize.skip_camera_obstacles or reading.state is not RangeState.VALID or reading.range_m is None:
+            return False
+        camera = self.safety.confirmed_camera(self.board)
+        if camera is None or now - camera[1] > self.safety.frame_stale_s:
+            return False
+        camera_m, _t, sigma = camera
+        return abs(camera_m - reading.range_m) <= 3.0 * math.hypot(sigma, reading.sigma_m) + self.cfg.localize.camera_gate_m
 
     async def _detect_step(self, tick: Tick) -> None:
         frame = self.board.frame

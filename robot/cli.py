@@ -18,7 +18,7 @@ log = logging.getLogger("robot")
 #: ``format_result(dict) -> str``
 EVAL_MODELS: tuple[str, ...] = ("place", "classifier", "segment", "position", "detector")
 #: ``robot eval STAGE`` beside the models, the same way: the objects task's tracker on a drive
-EVAL_MODULES: tuple[str, ...] = (*EVAL_MODELS, "tracking")
+EVAL_MODULES: tuple[str, ...] = (*EVAL_MODELS, "tracking", "localize")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--duration", type=_positive_float("--duration"), default=40.0, help="sim seconds per drive (--world)")
     ev.add_argument("--seed", type=int, default=0, help="seed of the simulated drive (--world)")
     ev.add_argument("--config", type=Path, action="append", default=None, metavar="FILE",
-                    help="place and tracking --world: config TOML over the defaults for the drive, [loop] place_hz and "
+                    help="place, tracking and localize --world: config TOML over the defaults for the drive, [loop] place_hz and "
                          "[models] place_dwell_s, [track] (repeatable, layered)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--data", type=Path, default=None, help="models: the dataset (its test split is scored)")
@@ -163,6 +163,9 @@ def format_table(summary: dict) -> str:  # type: ignore[type-arg]
         ("safety stops", f"{summary['safety']['stops']} {summary['safety']['reasons']}"),
         ("ended by", summary["stop_reason"]),
     ]
+    if (loc := summary.get("localize")) is not None:
+        err = loc["position_err_m"]
+        rows.insert(7, ("localization error", f"mean {err['mean']} / p95 {err['p95']} / final {err['final']} m"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 
@@ -171,8 +174,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if (args.boxes != "dataset" or args.detector is not None) and (args.stage != "position" or args.world):
         raise UsageError("`--boxes` and `--detector` apply to `robot eval position --data DIR` only "
                          "(a drive, --world, always takes the detector's boxes)")
-    if args.config and not (args.stage in ("place", "tracking") and args.world):
-        raise UsageError("`--config` applies to `robot eval place --world NAME` and `robot eval tracking --world NAME` "
+    if args.config and not (args.stage in ("place", "tracking", "localize") and args.world):
+        raise UsageError("`--config` applies to `robot eval place`, `tracking` and `localize` with `--world NAME` "
                          f"only; got it for `robot eval {args.stage}`"
                          + ("" if args.world else " without --world"))
     if args.stage in EVAL_MODULES:

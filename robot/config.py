@@ -44,6 +44,9 @@ class LoopConfig:
     place_hz: float = field(default=2.0, metadata=_num(0.1, 30, unit="Hz"))
     #: the detector, classifier and position MLP's rate when ``[models] objects = "on"``
     objects_hz: float = field(default=5.0, metadata=_num(0.1, 30, unit="Hz"))
+    #: the localization's rate when ``[localize] enabled`` (each step takes the newest sonar
+    #: reading and, with the room classifier on, its newest frame)
+    localize_hz: float = field(default=5.0, metadata=_num(0.5, 30, unit="Hz"))
     workers: int = field(default=2, metadata=_num(1, 8))
 
 
@@ -313,6 +316,75 @@ class TrackConfig:
 
 
 @dataclass(frozen=True)
+class LocalizeConfig:
+    """The Monte Carlo localization on the map (DESIGN section 6; docs/localization.md)."""
+
+    #: run it at `[loop] localize_hz`: the status's `pose` and the `/localize` topic
+    enabled: bool = False
+    #: the map: a world name or a world TOML file (empty: `robot sim` takes the simulated world)
+    map: str = ""
+    #: the map holds the standing obstacles of the world file as well as its walls
+    static_obstacles: bool = True
+    particles: int = field(default=500, metadata=_num(20, 20000))
+    #: where the particles start: about the map's `[start]` pose, or over every room's floor
+    start: str = field(default="map", metadata=_choice("map", "global"))
+    start_sigma_m: float = field(default=0.05, metadata=_num(0.0, 10.0, unit="m"))
+    start_sigma_rad: float = field(default=0.05, metadata=_num(0.0, 3.2, unit="rad"))
+    #: the odometry motion model's noise: of the distance, of the turn, and a turn per metre
+    distance_noise: float = field(default=0.15, metadata=_num(0.0, 1.0))
+    turn_noise: float = field(default=0.05, metadata=_num(0.0, 1.0))
+    turn_per_m_sigma_rad: float = field(default=0.2, metadata=_num(0.0, 1.0, unit="rad/m"))
+    #: the spread of the particles' own dead-reckoning drift at the start, and its random walk
+    drift_sigma_rad_m: float = field(default=0.2, metadata=_num(0.0, 2.0, unit="rad/m"))
+    drift_walk_rad_m: float = field(default=0.01, metadata=_num(0.0, 1.0, unit="rad/m"))
+    #: the spread added when the motion since the last step is not known
+    lost_sigma_m: float = field(default=0.1, metadata=_num(0.0, 5.0, unit="m"))
+    lost_sigma_rad: float = field(default=0.1, metadata=_num(0.0, 3.2, unit="rad"))
+    #: a particle this near a wall or outside every room has its weight multiplied by `blocked_weight`
+    wall_margin_m: float = field(default=0.05, metadata=_num(0.0, 1.0, unit="m"))
+    blocked_weight: float = field(default=0.01, metadata=_num(0.0, 1.0))
+    #: the sonar's beam model: the expected range's error, and the weights of a hit, of
+    #: something nearer than the map holds (an exponential of this rate) and of a random echo
+    range_sigma_m: float = field(default=0.1, metadata=_num(0.001, 1.0, unit="m"))
+    range_hit: float = field(default=0.7, metadata=_num(0.0, 1.0))
+    range_short: float = field(default=0.2, metadata=_num(0.0, 1.0))
+    range_short_rate_1_m: float = field(default=1.0, metadata=_num(0.01, 100.0, unit="1/m"))
+    range_random: float = field(default=0.1, metadata=_num(0.0, 1.0))
+    #: a surface met further than this from its normal gives no echo
+    max_incidence_deg: float = field(default=50.0, metadata=_num(0.0, 90.0, unit="deg"))
+    #: leave out a sonar reading that the camera's confirmed obstacle ahead explains (within 3
+    #: sigma of each other and `camera_gate_m`): a person standing, a chair moved, not the map
+    skip_camera_obstacles: bool = True
+    camera_gate_m: float = field(default=0.15, metadata=_num(0.0, 5.0, unit="m"))
+    #: the likelihood of a NO_ECHO where the map has a surface within range
+    no_echo_miss: float = field(default=0.2, metadata=_num(0.001, 1.0))
+    #: the room CNN's probabilities are raised to this power (0: not used) and floored
+    place_weight: float = field(default=0.5, metadata=_num(0.0, 1.0))
+    place_floor: float = field(default=0.02, metadata=_num(0.0, 1.0))
+    #: the path follower's look-ahead point is this far from the map's tape (0: not used), over
+    #: a floor of `path_outlier`
+    path_sigma_m: float = field(default=0.03, metadata=_num(0.0, 1.0, unit="m"))
+    path_outlier: float = field(default=0.1, metadata=_num(0.0, 1.0))
+    #: a step takes its measurements only once the robot has moved or turned this much since
+    #: the last that did (standing still, the same readings would shrink the cloud to a point)
+    update_min_m: float = field(default=0.02, metadata=_num(0.0, 5.0, unit="m"))
+    update_min_rad: float = field(default=0.05, metadata=_num(0.0, 3.2, unit="rad"))
+    #: resample when the effective sample size falls under this share of the particles
+    resample_ess: float = field(default=0.5, metadata=_num(0.0, 1.0))
+    #: recovery: the fast and slow averages of each sensor's likelihood; when the fast one falls
+    #: under `recover_ratio` of the slow one, up to `recover_max` of the particles (0: never)
+    #: are drawn afresh about the belief with this spread
+    recover_alpha_fast: float = field(default=0.3, metadata=_num(0.0, 1.0))
+    recover_alpha_slow: float = field(default=0.02, metadata=_num(0.0, 1.0))
+    recover_ratio: float = field(default=0.5, metadata=_num(0.01, 1.0))
+    #: off by default: a person standing where the map has none reads short, and the particles
+    #: drawn afresh then fit the map's wall behind (docs/localization.md)
+    recover_max: float = field(default=0.0, metadata=_num(0.0, 1.0))
+    recover_sigma_m: float = field(default=0.3, metadata=_num(0.0, 10.0, unit="m"))
+    recover_sigma_rad: float = field(default=0.3, metadata=_num(0.0, 3.2, unit="rad"))
+
+
+@dataclass(frozen=True)
 class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -324,6 +396,7 @@ class Config:
     service: ServiceConfig = field(default_factory=ServiceConfig)
     models: ModelsConfig = field(default_factory=ModelsConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
 
     def replace(self, section: str, **changes: Any) -> Config:
         return dataclasses.replace(self, **{section: dataclasses.replace(getattr(self, section), **changes)})

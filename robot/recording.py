@@ -76,6 +76,7 @@ TOPICS: dict[str, str] = {
     "place": "/place",
     "objects": "/objects",
     "tracks": "/tracks",
+    "localize": "/localize",
 }
 #: the topic the obstacle mask goes to (written with ``obstacles``)
 MASK_TOPIC = "/detections/mask"

@@ -94,6 +94,14 @@ def _tracks_status(tracks: Any) -> list[dict[str, Any]] | None:
     ]
 
 
+def _pose_status(pose: Any) -> dict[str, Any] | None:
+    """The localization's belief for the status line; ``None`` while it is off or has not run."""
+    if pose is None:
+        return None
+    return {"x_m": round(pose.x, 3), "y_m": round(pose.y, 3), "yaw_rad": round(pose.yaw, 3),
+            "sigma_m": round(pose.sigma_m, 3), "room": pose.room}
+
+
 class RequestError(UsageError):
     """A request the service refuses; the message goes back to the client, the service goes on."""
 
@@ -302,6 +310,7 @@ class Service:
             "room": board.place.place if board.place is not None else None,
             "objects": _objects_status(board.objects),
             "tracks": _tracks_status(board.tracks),
+            "pose": _pose_status(board.pose),
             "safety": list(board.verdict.reasons) if board.verdict is not None else [],
             "tasks": tasks,
             "overruns": sum(t.stats.overruns for t in fw.loop.tasks.values()),

@@ -228,7 +228,14 @@ def run_sim(
             sonar = SimSonar(world, faults, seed=seed * 4 + 2)
             motors = SimMotors(world, faults)
             runtime = Runtime(workers=cfg.loop.workers, device=device, charge=options.charge, seed=seed)
-            fw = Firmware(cfg, camera=camera, sonar=sonar, motors=motors, runtime=runtime, recorder=recorder)
+            floor_map = None
+            if cfg.localize.enabled and not cfg.localize.map:
+                # the localization's map is the simulated world, unless the config names another
+                from robot.perception.localize import FloorMap
+
+                floor_map = FloorMap.from_world(spec, static_obstacles=cfg.localize.static_obstacles)
+            fw = Firmware(cfg, camera=camera, sonar=sonar, motors=motors, runtime=runtime, recorder=recorder,
+                          floor_map=floor_map)
             stop_distance = cfg.safety.stop_distance_m
 
             def sample_truth() -> None:

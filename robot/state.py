@@ -100,6 +100,8 @@ class Board:
     objects: Any = None
     #: the tracker's tracks after the latest objects (robot.perception.tracking.Tracks)
     tracks: Any = None
+    #: the localization's latest belief (robot.perception.localize.PoseEstimate)
+    pose: Any = None
     #: distance travelled (integrated commanded speed) since the start
     odometry_m: float = 0.0
     #: ``odometry_m`` when ``last_valid_range`` arrived

@@ -90,6 +90,14 @@ def summarize(run: SimRun) -> dict[str, Any]:
     ]
     duration = run.ended_s - run.started_s
     ranges = [r for _t, r in run.recorder.get("range")]
+    localize = None
+    if steps := run.recorder.get("localize"):
+        from robot.eval.localize import pose_errors
+
+        pos_err, yaw_err = pose_errors(steps, run.truth)
+        localize = {"steps": len(steps), "position_err_m": {"mean": round(float(np.mean(pos_err)), 4),
+                                                             "p95": _percentile(pos_err, 95), "final": round(pos_err[-1], 4)},
+                    "yaw_err_deg": {"mean": round(float(np.mean(yaw_err)), 3), "final": round(yaw_err[-1], 3)}}
     return {
         "world": spec.name,
         "seed": run.options.seed,
@@ -127,5 +135,7 @@ def summarize(run: SimRun) -> dict[str, Any]:
             "pings_no_echo": sum(1 for r in ranges if r.state.value == "no_echo"),
             "pings_failed": sum(1 for r in ranges if r.state.value == "failed"),
         },
+        #: the localization's belief against the simulator's pose (``[localize] enabled``; else None)
+        "localize": localize,
         "options": options_dict(run.options),
     }

@@ -585,7 +585,7 @@ def test_eval_config_is_refused_where_it_does_nothing(capsys: pytest.CaptureFixt
     cfg = tmp_path / "robot.toml"
     cfg.write_text("")
     assert main(["eval", "classifier", "--config", str(cfg)]) == 2
-    assert "`--config` applies to `robot eval place --world NAME` and `robot eval tracking --world NAME` only" in capsys.readouterr().err
+    assert "`--config` applies to `robot eval place`, `tracking` and `localize` with `--world NAME` only" in capsys.readouterr().err
     assert main(["eval", "place", "--config", str(cfg)]) == 2
     assert "without --world" in capsys.readouterr().err
 
