@@ -152,7 +152,11 @@ def localizer(cfg: Config, floor_map: FloorMap | None = None) -> MonteCarloLocal
             floor_map = FloorMap.load(lc.map, static_obstacles=lc.static_obstacles)
         except WorldError as exc:
             raise ConfigError(f"`[localize] map`: {exc}") from None
-    return MonteCarloLocalizer(floor_map, lc, sonar_x_m=cfg.robot.sonar_x_m)
+    loc = MonteCarloLocalizer(floor_map, lc, sonar_x_m=cfg.robot.sonar_x_m)
+    # the first cast compiles the ray kernel, or loads it from Numba's cache: at start-up, not
+    # in the first step (a fifth of a second here, seconds at a Pi's speed in the simulation)
+    loc.expected_ranges()
+    return loc
 
 
 class Firmware:

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from robot.config import Config, load_config
 from robot.errors import ConfigError
 
@@ -38,7 +40,7 @@ SERVICE_WATCHDOG_S = 2.0
 #: ``sun_path`` of ``struct sockaddr_un`` on Linux holds 108 bytes with the terminating NUL
 SOCKET_PATH_MAX_BYTES = 107
 #: the row names, in the order they are checked and printed
-ROWS = ("config", "watchdog", "models", "numba cache", "camera", "gpio", "uart", "disk", "socket")
+ROWS = ("config", "watchdog", "models", "map", "numba cache", "camera", "gpio", "uart", "disk", "socket")
 
 _MIB = 1024 * 1024
 
@@ -71,6 +73,7 @@ def run_checks(
         return rows + [Row(name, SKIP, "config invalid") for name in ROWS[1:]]
     rows.append(check_watchdog(cfg))
     rows.append(check_models(model_paths(cfg), appearance=cfg.detect.appearance == "segment"))
+    rows.append(check_map(cfg))
     rows.append(check_numba_cache())
     rows.append(check_camera(cfg, camera_info=camera_info))
     rows.append(check_gpio(cfg, pin_factory=pin_factory))
@@ -222,6 +225,23 @@ def _is_cached(index: Path, source: Path, dispatcher: object) -> bool:
     except (AttributeError, OSError, EOFError, ValueError):
         # not Numba's layout (another version): fall back on file times
         return index.is_file() and index.stat().st_mtime >= source.stat().st_mtime
+
+
+def check_map(cfg: Config) -> Row:
+    """The localization's map loads (``[localize] map``, when ``[localize] enabled``)."""
+    if not cfg.localize.enabled:
+        return Row("map", SKIP, "`[localize] enabled` is false")
+    from robot.app import localizer
+
+    try:
+        loc = localizer(cfg)
+    except ConfigError as exc:
+        return Row("map", FAIL, str(exc))
+    assert loc is not None
+    m = loc.map
+    tape = float(np.hypot(*np.diff(m.tape, axis=0).T).sum()) if len(m.tape) > 1 else 0.0
+    return Row("map", OK, f"{cfg.localize.map} ({m.name}): {len(m.rooms)} rooms, {len(m.segments)} faces, "
+                          f"{tape:.1f} m of tape, {loc.n} particles")
 
 
 def check_numba_cache() -> Row:

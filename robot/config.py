@@ -317,7 +317,7 @@ class TrackConfig:
 
 @dataclass(frozen=True)
 class LocalizeConfig:
-    """The Monte Carlo localization on the map (DESIGN section 6; docs/localization.md)."""
+    """The Monte Carlo localization on the map (docs/localization.md)."""
 
     #: run it at `[loop] localize_hz`: the status's `pose` and the `/localize` topic
     enabled: bool = False
@@ -325,7 +325,7 @@ class LocalizeConfig:
     map: str = ""
     #: the map holds the standing obstacles of the world file as well as its walls
     static_obstacles: bool = True
-    particles: int = field(default=500, metadata=_num(20, 20000))
+    particles: int = field(default=250, metadata=_num(20, 20000))
     #: where the particles start: about the map's `[start]` pose, or over every room's floor
     start: str = field(default="map", metadata=_choice("map", "global"))
     start_sigma_m: float = field(default=0.05, metadata=_num(0.0, 10.0, unit="m"))

@@ -801,7 +801,8 @@ def claim_boot_mission(runs_dir: Path, boot_id_path: Path = BOOT_ID_PATH) -> boo
 
 
 def format_status_line(status: dict[str, Any], width: int = 120) -> str:
-    """One line for a terminal: mode, speed, range, room, per-task rates and overruns."""
+    """One line for a terminal: mode, speed, range, room, the localization's pose (when it
+    runs), per-task rates and overruns."""
     command = status.get("command") or {}
     range_m = status.get("range_m")
     range_text = f"{range_m:.2f} m" if isinstance(range_m, int | float) else str(status.get("range_state") or "-")
@@ -812,9 +813,11 @@ def format_status_line(status: dict[str, Any], width: int = 120) -> str:
         for name, row in (status.get("tasks") or {}).items()
     )
     safety = ",".join(status.get("safety") or []) or "ok"
+    pose = status.get("pose")
+    at = f"at {pose['x_m']:.2f},{pose['y_m']:.2f} ({pose['room'] or '-'})  " if pose else ""
     line = (
         f"{status.get('mode', '?'):<6} {command.get('source', '-')}:{command.get('reason', '-'):<10.10} "
-        f"v {status.get('speed_m_s', 0.0):+.2f} m/s  range {range_text:<8} room {status.get('room') or '-'}  "
+        f"v {status.get('speed_m_s', 0.0):+.2f} m/s  range {range_text:<8} room {status.get('room') or '-'}  {at}"
         f"safety {safety:<10.10}  Hz {rates}  overruns {status.get('overruns', 0)}"
         + (f"  left {left:.0f} s" if isinstance(left, int | float) else "")
     )

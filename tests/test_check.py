@@ -142,6 +142,22 @@ def test_watchdog_rate_too_slow_for_the_unit_fails() -> None:
 # -- the Numba cache ----------------------------------------------------------------------------
 
 
+def test_the_localization_map_is_loaded_when_it_runs(tmp_path: Path) -> None:
+    from robot.config import load_config
+
+    config = tmp_path / "map.toml"
+    assert check.check_map(load_config()).status == check.SKIP
+    config.write_text("[localize]\nenabled = true\n")
+    row = check.check_map(load_config(config))
+    assert row.status == check.FAIL and "`[localize] map` must name the map" in row.detail
+    config.write_text('[localize]\nenabled = true\nmap = "no-such-world"\n')
+    row = check.check_map(load_config(config))
+    assert row.status == check.FAIL and "`[localize] map`" in row.detail and "no-such-world" in row.detail
+    config.write_text('[localize]\nenabled = true\nmap = "office"\n')
+    row = check.check_map(load_config(config))
+    assert row.status == check.OK and row.detail.startswith("office (office): 4 rooms, ") and "12.6 m of tape, 250 particles" in row.detail
+
+
 def test_unwritable_numba_cache_dir_fails(sim_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     blocker = tmp_path / "not-a-folder"
     blocker.write_text("")  # a file where the cache folder should be: unwritable even for root

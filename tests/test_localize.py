@@ -246,7 +246,7 @@ def test_the_localize_task_needs_a_map(tmp_path: Path) -> None:
         localizer(load_config(on))
     on.write_text('[localize]\nenabled = true\nmap = "office"\n')
     loc = localizer(load_config(on))
-    assert loc is not None and loc.map.name == "office" and loc.n == 500
+    assert loc is not None and loc.map.name == "office" and loc.n == 250
     assert localizer(load_config()) is None
 
 
@@ -326,3 +326,22 @@ def test_a_chair_on_the_map_is_its_four_legs() -> None:
     assert between == pytest.approx(4.5 - 0.05 - 1.0)
     leg_y = 1.2 + 0.225 - 0.018
     assert m.cast(np.array([1.0]), np.array([leg_y]), east, cos_max_incidence=0.0)[0] == pytest.approx(2.0 - 0.225 - 1.0)
+
+
+def test_the_belief_round_trips_through_the_recording_with_its_schema(tmp_path: Path) -> None:
+    from robot.recording import McapRecorder
+    from tests.test_recording import check_schema, official_messages, validate
+
+    loc = MonteCarloLocalizer(room_map(), LocalizeConfig(particles=100), sonar_x_m=0.09)
+    with McapRecorder(tmp_path, blocking=True) as rec:
+        for k in range(3):
+            rec.write("localize", 0.2 * k, loc.step(0.2 * k, PlanarMotion(0.05, 0.0, 0.0)))
+    [path] = rec.files
+    bodies = []
+    for schema, channel, message in official_messages(path):
+        body, doc = json.loads(message.data), json.loads(schema.data)
+        check_schema(doc)
+        validate(body, doc)
+        assert channel.topic == "/localize" and schema.name == "robot.PoseEstimate"
+        bodies.append(body)
+    assert len(bodies) == 3 and bodies[-1]["room"] == "Lab" and bodies[-1]["x"] == pytest.approx(0.5 + 3 * 0.05, abs=0.02)

@@ -108,6 +108,10 @@ def test_status_line_shows_mode_speed_range_room_rates_and_overruns() -> None:
     )
     for part in ("drive", "path:follow", "+0.21 m/s", "1.23 m", "room -", "camera:30", "sonar:16", "path:-", "overruns 2", "left 12 s"):
         assert part in line, (part, line)
+    assert " at " not in line
+    located = format_status_line({"mode": "drive", "pose": {"x_m": 1.234, "y_m": 5.0, "yaw_rad": 0.1, "sigma_m": 0.02,
+                                                            "room": "Hall"}}, width=400)
+    assert "at 1.23,5.00 (Hall)" in located
 
 
 # -- the hardware lock ------------------------------------------------------------------------

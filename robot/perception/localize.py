@@ -1,4 +1,4 @@
-"""Where the robot is on its map: a Monte Carlo localization (particle filter, DESIGN section 6).
+"""Where the robot is on its map: a Monte Carlo localization (a particle filter).
 
 The map is a world file (:mod:`drivers.sim.world`, the same TOML the simulator builds its
 world from): its rooms with their kinds, its walls with their doors, and its standing
@@ -25,8 +25,9 @@ call straight. Each particle carries its own drift, so the filter learns the rob
   tenths of a second apart are not independent) and floored.
 - **Tape** (:meth:`MonteCarloLocalizer.update_path`): the path follower's look-ahead point
   must lie on the map's tape.
-- **Recovery**: when the data stop fitting the belief, some particles are drawn afresh about
-  it (augmented MCL).
+- **Recovery** (``recover_max``, off by default): when the data stop fitting the belief, some
+  particles are drawn afresh about it (augmented MCL).
+- The measurements are taken only once the robot has moved (:meth:`MonteCarloLocalizer.step`).
 - **Resampling**: low-variance (systematic) resampling when the effective sample size falls
   under ``resample_ess`` of the particles.
 
