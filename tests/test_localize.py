@@ -345,3 +345,21 @@ def test_the_belief_round_trips_through_the_recording_with_its_schema(tmp_path: 
         assert channel.topic == "/localize" and schema.name == "robot.PoseEstimate"
         bodies.append(body)
     assert len(bodies) == 3 and bodies[-1]["room"] == "Lab" and bodies[-1]["x"] == pytest.approx(0.5 + 3 * 0.05, abs=0.02)
+
+
+def test_the_robot_drives_on_when_the_localize_task_dies(room: Path, tmp_path: Path) -> None:
+    """Nothing steers on the pose: a dead localize task leaves it stale and the robot follows
+    the tape on (the motor trace never stops after the kill); until then the summary scores it."""
+    from robot.summary import summarize
+    from tests.test_closed_loop import first_stop_after, wheels_at
+    from tests.test_objects import drive
+
+    cfg = tmp_path / "localize.toml"
+    cfg.write_text("[localize]\nenabled = true\n")
+    run = drive(room, cfg, 4.0, faults=["kill:localize@1.0"])
+    assert not run.firmware.loop.tasks["localize"].alive
+    assert max(t for t, _ in run.recorder.get("localize")) < 1.0
+    assert first_stop_after(run, 1.0) is None or first_stop_after(run, 1.0) >= 3.99
+    assert wheels_at(run, 3.9) != (0.0, 0.0)
+    localize = summarize(run)["localize"]
+    assert localize["steps"] == 5 and localize["position_err_m"]["mean"] < 0.05

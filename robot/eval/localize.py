@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from robot.errors import UsageError
+from robot.eval import require_drive
 
 
 def _figures(err: list[float]) -> dict[str, Any]:
@@ -136,10 +137,7 @@ def evaluate_drive(world: str, *, duration_s: float, seed: int, config: list[Pat
 
 
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
-    if not getattr(args, "world", None):
-        raise UsageError("`robot eval localize` needs --world NAME (a simulated drive)")
-    if args.data is not None or args.model is not None:
-        raise UsageError("`robot eval localize` takes --world, --duration, --seed and --config; --data and --model do not apply")
+    require_drive(args, "localize")
     return evaluate_drive(args.world, duration_s=args.duration, seed=args.seed, config=args.config)
 
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from robot.config import Config, load_config
 from robot.errors import UsageError
+from robot.eval import require_drive
 from robot.perception.objects import Objects
 from robot.perception.tracking import Tracks
 
@@ -218,10 +219,7 @@ def evaluate_drive(world: str, *, duration_s: float, seed: int, config: list[Pat
 
 
 def evaluate(args: argparse.Namespace) -> dict[str, Any]:
-    if not getattr(args, "world", None):
-        raise UsageError("`robot eval tracking` needs --world NAME (a simulated drive)")
-    if args.data is not None or args.model is not None:
-        raise UsageError("`robot eval tracking` takes --world, --duration and --seed; --data and --model do not apply")
+    require_drive(args, "tracking")
     return evaluate_drive(args.world, duration_s=args.duration, seed=args.seed, config=args.config)
 
 
