@@ -388,7 +388,12 @@ class Firmware:
             reading = None  # an obstacle the camera sees where the sonar echoes: not the map's
         last = self._localize_t
         t = reading.t if reading is not None and (last is None or reading.t >= last) else now
-        motion = PlanarMotion(0.0, 0.0, 0.0) if last is None or t <= last else self.odometry.motion_between(last, t)
+        start = self.odometry.start_t
+        if last is None or t <= last or start is None or t <= start:
+            motion: PlanarMotion | None = PlanarMotion(0.0, 0.0, 0.0)
+        else:
+            # before the first command the robot stood still: the motion counts from then
+            motion = self.odometry.motion_between(max(last, start), t)
         self._localize_t = t
         classes = self.place.classes if self.place is not None else ()
         # the job touches only the particles, and the task awaits one job before the next

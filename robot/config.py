@@ -332,7 +332,7 @@ class LocalizeConfig:
     start_sigma_rad: float = field(default=0.05, metadata=_num(0.0, 3.2, unit="rad"))
     #: the odometry motion model's noise: of the distance, of the turn, and a turn per metre
     distance_noise: float = field(default=0.15, metadata=_num(0.0, 1.0))
-    turn_noise: float = field(default=0.05, metadata=_num(0.0, 1.0))
+    turn_noise: float = field(default=0.2, metadata=_num(0.0, 1.0))
     turn_per_m_sigma_rad: float = field(default=0.2, metadata=_num(0.0, 1.0, unit="rad/m"))
     #: the spread of the particles' own dead-reckoning drift at the start, and its random walk
     drift_sigma_rad_m: float = field(default=0.2, metadata=_num(0.0, 2.0, unit="rad/m"))

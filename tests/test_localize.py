@@ -363,3 +363,20 @@ def test_the_robot_drives_on_when_the_localize_task_dies(room: Path, tmp_path: P
     assert wheels_at(run, 3.9) != (0.0, 0.0)
     localize = summarize(run)["localize"]
     assert localize["steps"] == 5 and localize["position_err_m"]["mean"] < 0.05
+
+
+def test_an_unmapped_crate_ahead_does_not_drag_the_belief(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The test room's crate pinned on the tape 1.7 m ahead (not on the map: it has a route):
+    the robot drives up to it and stops. The sonar reads the crate, not the map's wall, and the
+    tape says nothing along itself; the belief stays within a few centimetres. (Its first step
+    used to reach back before the first command, where the odometry has no pose, and spread
+    the cloud by `lost_sigma_m`: 24 cm off by the stop.)"""
+    from robot.cli import main
+
+    world = tmp_path / "ahead.toml"
+    world.write_text(ROOM.replace("at = [2.0, 2.6]", "at = [2.2, 1.5]"))
+    assert main(["eval", "localize", "--world", str(world), "--duration", "8", "--seed", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert not result["goal_reached"]  # it stops short of the crate
+    assert result["position_err_m"]["mean"] < 0.06 and result["position_err_m"]["max"] < 0.1
+    assert result["ranges_taken"] < result["steps"] / 2  # the camera explains most readings

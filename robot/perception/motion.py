@@ -83,6 +83,8 @@ class Odometry:
         self.lag_s = lag_s
         self.history_s = history_s
         self._t: float | None = None
+        #: the time of the first command: the robot stood at the start pose until then
+        self.start_t: float | None = None
         self._v = 0.0
         self._w = 0.0
         self._pose = (0.0, 0.0, 0.0)
@@ -96,6 +98,8 @@ class Odometry:
 
     def advance(self, t: float, linear_m_s: float, angular_rad_s: float) -> None:
         """The command ``(linear_m_s, angular_rad_s)`` applies from ``t`` on."""
+        if self.start_t is None:
+            self.start_t = t
         if self._t is not None and t > self._t:
             dt = t - self._t
             # first-order lag towards the command in force since self._t: the exact speed at
