@@ -64,6 +64,12 @@ def obstacle_to_stop_events(run: SimRun) -> list[dict[str, float]]:
     return events
 
 
+def goal_reached_at(run: SimRun) -> float | None:
+    """The first truth sample's time with the robot within the goal's radius, ``None`` if never."""
+    goal = run.spec.goal
+    return next((t for t, x, y, *_ in run.truth if math.hypot(x - goal.at[0], y - goal.at[1]) <= goal.radius_m), None)
+
+
 def summarize(run: SimRun) -> dict[str, Any]:
     fw = run.firmware
     spec = run.spec
@@ -75,8 +81,7 @@ def summarize(run: SimRun) -> dict[str, Any]:
         along, d = arc_length_progress(path_points, x, y)
         if d <= 0.15:
             progress = max(progress, along)
-    goal = spec.goal
-    goal_reached = any(math.hypot(x - goal.at[0], y - goal.at[1]) <= goal.radius_m for _t, x, y, *_ in run.truth)
+    goal_reached = goal_reached_at(run) is not None
     commands = [c for _t, c in run.recorder.get("command")]
     frame_latency = [c.t - c.input_t for c in commands if c.source == "path" and c.input_t is not None]
     events = obstacle_to_stop_events(run)

@@ -24,16 +24,14 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import io
 import math
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from robot.errors import UsageError
-from robot.eval import require_drive
+from robot.eval import drive_with, require_drive
 
 
 def _figures(err: list[float]) -> dict[str, Any]:
@@ -85,20 +83,12 @@ def pose_errors(steps: list[tuple[float, Any]], truth: list[tuple[float, ...]]) 
 
 def evaluate_drive(world: str, *, duration_s: float, seed: int, config: list[Path] | None = None) -> dict[str, Any]:
     """The localization's figures along one drive on ``world`` (see the module's docstring)."""
-    from robot.config import load_config
-    from robot.sim import SimOptions, run_sim
+    from robot.summary import goal_reached_at
 
-    with tempfile.TemporaryDirectory(prefix="robot-eval-localize-") as tmp:
-        on = Path(tmp) / "localize.toml"
-        on.write_text("[localize]\nenabled = true\n")
-        layers = [*(config or []), on]
-        run = run_sim(SimOptions(world=world, duration_s=duration_s, seed=seed, config=layers, progress=False,
-                                 plots=False), stream=io.StringIO())
-        cfg = load_config(layers)
-    spec = run.spec
-    goal = spec.goal
-    end_t = next((row[0] for row in run.truth if math.hypot(row[1] - goal.at[0], row[2] - goal.at[1]) <= goal.radius_m),
-                 math.inf)
+    run = drive_with(world, "[localize]\nenabled = true\n", duration_s=duration_s, seed=seed, config=config)
+    spec, cfg = run.spec, run.config
+    goal_t = goal_reached_at(run)
+    end_t = math.inf if goal_t is None else goal_t
     steps = [(t, e) for t, e in run.recorder.get("localize") if t <= end_t]
     if not steps:
         raise UsageError(f"--world {world}: the drive gave no localize step before the goal")

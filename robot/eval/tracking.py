@@ -30,16 +30,15 @@ from __future__ import annotations
 
 import argparse
 import math
-import tempfile
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from robot.config import Config, load_config
+from robot.config import Config
 from robot.errors import UsageError
-from robot.eval import require_drive
+from robot.eval import drive_with, require_drive
 from robot.perception.objects import Objects
 from robot.perception.tracking import Tracks
 
@@ -66,10 +65,6 @@ def drive_tracks(world: str, *, duration_s: float, seed: int,
     reckoning with the turns measured on the floor) with the simulator's truth when its frame
     was taken, until the goal: (the world spec, the configuration it ran with, [(objects,
     tracks, truth)])."""
-    import io
-
-    from robot.sim import SimOptions, run_sim
-
     truths: dict[float, Any] = {}
     done = {"t": math.inf}
 
@@ -82,17 +77,12 @@ def drive_tracks(world: str, *, duration_s: float, seed: int,
             done["t"] = frame.t
         truths[frame.t] = truth
 
-    with tempfile.TemporaryDirectory(prefix="robot-eval-tracking-") as tmp:
-        on = Path(tmp) / "objects.toml"  # the objects task on, over the given files
-        on.write_text('[models]\nobjects = "on"\n')
-        layers = [*(config or []), on]
-        run = run_sim(SimOptions(world=world, duration_s=duration_s, seed=seed, config=layers, progress=False,
-                                 plots=False), stream=io.StringIO(), on_frame=on_frame)
-        cfg = load_config(layers)
+    run = drive_with(world, '[models]\nobjects = "on"\n', duration_s=duration_s, seed=seed, config=config,
+                     on_frame=on_frame)
     tracks = dict(run.recorder.get("tracks"))
     rows = [(objects, tracks[t], truths[t]) for t, objects in run.recorder.get("objects")
             if t in truths and t in tracks and t <= done["t"]]
-    return run.spec, cfg, rows
+    return run.spec, run.config, rows
 
 
 def score_tracks(spec: Any, rows: list[tuple[Objects, Tracks, Any]], cfg: Config) -> dict[str, Any]:
