@@ -25,8 +25,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from robot.config import Config, load_config
 from robot.errors import ConfigError
 
@@ -239,9 +237,8 @@ def check_map(cfg: Config) -> Row:
         return Row("map", FAIL, str(exc))
     assert loc is not None
     m = loc.map
-    tape = float(np.hypot(*np.diff(m.tape, axis=0).T).sum()) if len(m.tape) > 1 else 0.0
     return Row("map", OK, f"{cfg.localize.map} ({m.name}): {len(m.rooms)} rooms, {len(m.segments)} faces, "
-                          f"{tape:.1f} m of tape, {loc.n} particles")
+                          f"{m.tape_length_m:.1f} m of tape, {loc.n} particles")
 
 
 def check_numba_cache() -> Row:

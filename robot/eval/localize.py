@@ -55,12 +55,8 @@ def dead_reckoning(commands: list[tuple[float, Any]], start: tuple[float, float,
     odo = Odometry(lag_s=lag_s, history_s=math.inf)
     for t, command in commands:
         odo.advance(t, command.linear_m_s, command.angular_rad_s)
-    out = []
-    for t in times:
-        pose = odo.pose_at(t)
-        x, y, th = pose if pose is not None else (0.0, 0.0, 0.0)
-        out.append(compose(start, PlanarMotion(x, y, th)) if pose is not None else start)
-    return out
+    poses = [odo.pose_at(t) for t in times]
+    return [start if pose is None else compose(start, PlanarMotion(*pose)) for pose in poses]
 
 
 def truth_at(truth: list[tuple[float, ...]], t: float) -> tuple[float, ...]:

@@ -88,7 +88,8 @@ class FloorMap:
         self.start = start
         #: (P, 2) the tape's polyline (empty: the map has no tape)
         self.tape = np.zeros((0, 2)) if tape is None else np.asarray(tape, dtype=np.float64).reshape(-1, 2)
-        self._rooms = np.array([r.footprint for r in rooms], dtype=np.float64)
+        #: (R, 4) x0, y0, x1, y1 of every room, in file order
+        self.footprints = np.array([r.footprint for r in rooms], dtype=np.float64)
 
     @classmethod
     def from_world(cls, spec: WorldSpec, *, static_obstacles: bool = True) -> FloorMap:
@@ -154,17 +155,12 @@ class FloorMap:
 
     def room_index(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """The index of the first room holding each point (file order), -1 for none."""
-        r = self._rooms
-        inside = ((x[:, None] >= r[None, :, 0]) & (x[:, None] <= r[None, :, 2])
-                  & (y[:, None] >= r[None, :, 1]) & (y[:, None] <= r[None, :, 3]))
+        inside = _inside(x, y, self.footprints)
         return np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
 
     def blocked(self, x: np.ndarray, y: np.ndarray, margin_m: float) -> np.ndarray:
         """Whether each point lies within ``margin_m`` of a wall or outside every room."""
-        w = self.walls
-        near = ((x[:, None] >= w[None, :, 0] - margin_m) & (x[:, None] <= w[None, :, 2] + margin_m)
-                & (y[:, None] >= w[None, :, 1] - margin_m) & (y[:, None] <= w[None, :, 3] + margin_m)).any(axis=1)
-        return near | (self.room_index(x, y) < 0)
+        return _inside(x, y, self.walls, margin_m).any(axis=1) | (self.room_index(x, y) < 0)
 
     def tape_distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Each point's distance to the tape's polyline (``inf`` without a tape)."""
@@ -178,9 +174,18 @@ class FloorMap:
         dx, dy = px - u * e[None, :, 0], py - u * e[None, :, 1]
         return np.sqrt((dx * dx + dy * dy).min(axis=1))
 
-    def area_m2(self) -> float:
-        r = self._rooms
-        return float(((r[:, 2] - r[:, 0]) * (r[:, 3] - r[:, 1])).sum())
+    @property
+    def tape_length_m(self) -> float:
+        """The tape's length along its polyline."""
+        return float(np.hypot(*np.diff(self.tape, axis=0).T).sum()) if len(self.tape) > 1 else 0.0
+
+
+def _inside(x: np.ndarray, y: np.ndarray, rects: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+    """(points, rects): whether each point lies inside each (x0, y0, x1, y1) rectangle grown by
+    ``margin_m`` (edges included)."""
+    x, y = x[:, None], y[:, None]
+    return ((x >= rects[None, :, 0] - margin_m) & (x <= rects[None, :, 2] + margin_m)
+            & (y >= rects[None, :, 1] - margin_m) & (y <= rects[None, :, 3] + margin_m))
 
 
 @dataclass(frozen=True, slots=True)
@@ -229,7 +234,7 @@ class MonteCarloLocalizer:
         every room's floor with ``start = "global"`` (and no ``pose``)."""
         cfg, rng, n = self.cfg, self._rng, self.n
         if pose is None and cfg.start == "global":
-            rooms = self.map._rooms
+            rooms = self.map.footprints
             area = (rooms[:, 2] - rooms[:, 0]) * (rooms[:, 3] - rooms[:, 1])
             pick = rng.choice(len(rooms), size=n, p=area / area.sum())
             x = rng.uniform(rooms[pick, 0], rooms[pick, 2])
@@ -356,11 +361,8 @@ class MonteCarloLocalizer:
         short = np.where(z <= r, rate * math.exp(-rate * z) / (1.0 - np.exp(-rate * r)), 0.0)
         return cfg.range_hit * hit + cfg.range_short * short + cfg.range_random / SONAR_MAX_RANGE_M
 
-    def update_range(self, reading: Range, motion: PlanarMotion | None = None) -> bool:
-        """Predict to the reading's time by ``motion`` (when given), then weigh the particles by
-        it; returns whether the reading was taken."""
-        if motion is not None:
-            self.predict(reading.t, motion)
+    def update_range(self, reading: Range) -> bool:
+        """Weigh the particles by the sonar ``reading``; returns whether it was taken."""
         likelihood = self.range_likelihood(reading, self.expected_ranges())
         if likelihood is None:
             return False
