@@ -410,8 +410,8 @@ class Firmware:
         reading out (``[localize] skip_camera_obstacles``)."""
         if not self.cfg.localize.skip_camera_obstacles or reading.state is not RangeState.VALID or reading.range_m is None:
             return False
-        camera = self.safety.confirmed_camera(self.board)
-        if camera is None or now - camera[1] > self.safety.frame_stale_s:
+        camera = self.safety.fresh_camera(now, self.board)
+        if camera is None:
             return False
         camera_m, _t, sigma = camera
         return abs(camera_m - reading.range_m) <= 3.0 * math.hypot(sigma, reading.sigma_m) + self.cfg.localize.camera_gate_m

@@ -102,12 +102,17 @@ class Safety:
             return None
         return float(obstacles.ahead_m), obstacles.t, float(obstacles.ahead_sigma_m)
 
-    def camera_ahead_m(self, now: float, board: Board) -> float | None:
-        """The camera's nearest obstacle ahead (from the sonar's face), if confirmed and fresh."""
+    def fresh_camera(self, now: float, board: Board) -> tuple[float, float, float] | None:
+        """:meth:`confirmed_camera` if its frame is no older than ``frame_stale_s``, else ``None``."""
         confirmed = self.confirmed_camera(board)
         if confirmed is None or now - confirmed[1] > self.frame_stale_s:
             return None
-        return confirmed[0]
+        return confirmed
+
+    def camera_ahead_m(self, now: float, board: Board) -> float | None:
+        """The camera's nearest obstacle ahead (from the sonar's face), if confirmed and fresh."""
+        fresh = self.fresh_camera(now, board)
+        return None if fresh is None else fresh[0]
 
     def speed_cap(self, now: float, board: Board) -> float | None:
         """Linear speed allowed by the free space ahead: slow down towards the stop distance."""
